@@ -1,0 +1,578 @@
+"""Differentiable tile-based splatting of isotropic Gaussians (SPEC 4), in pure JAX.
+
+The renderer has three stages, each a pure function:
+
+1. :func:`project` maps Gaussians to image-space splats (center ``(u, v)`` in pixels, screen radius
+   ``r = f s / z`` with ``f = (fx + fy) / 2``, opacity, camera depth ``z``). Gaussians with
+   ``z <= near`` or ``z >= far`` are culled.
+2. :func:`bin_tiles` assigns splats to the 16 x 16 tiles their square of half-width
+   ``r sqrt(2 ln(255 o))`` overlaps and sorts every tile's list front to back. Lists live in one
+   flat array of (tile, depth-rank) keys, so a tile's list may be of any length; its size, the
+   *pair capacity*, is a static shape (see :func:`pair_capacity`).
+3. :func:`composite` blends per-splat features front to back for every pixel of every tile at
+   once, scanning the tile lists slot by slot in fixed-size chunks until every pixel has ended (the
+   1e-4 transmittance rule) or the lists are exhausted. Its custom VJP rebuilds the transmittance
+   backwards from its final value, as the reference CUDA rasterizers do; the same reverse
+   traversal (:func:`reverse_traversal`) gives Fisher diagonals and any other per-slot reduction.
+
+:func:`render` chains them into ``RenderOutput(rgb, depth, silhouette, overflow)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from .camera import Camera
+from .gaussians import Gaussians
+
+__all__ = [
+    "ALPHA_MAX",
+    "ALPHA_MIN",
+    "TILE",
+    "TRANSMITTANCE_MIN",
+    "ProjectedGaussians",
+    "RenderOutput",
+    "TileBins",
+    "Traversal",
+    "bin_tiles",
+    "composite",
+    "count_pairs",
+    "forward_traversal",
+    "pair_capacity",
+    "project",
+    "render",
+    "render_features",
+    "reverse_traversal",
+]
+
+#: Opacity cap of one contribution.
+ALPHA_MAX = 0.99
+#: Contributions below this alpha are skipped.
+ALPHA_MIN = 1.0 / 255.0
+#: A contribution that would bring the transmittance below this ends the pixel's list.
+TRANSMITTANCE_MIN = 1e-4
+#: Tile side in pixels.
+TILE = 16
+#: Slots composited per iteration of the traversal loop (unrolled inside it).
+CHUNK = 8
+#: Smallest pair capacity bucket.
+MIN_PAIR_CAPACITY = 4096
+
+
+class RenderOutput(eqx.Module):
+    """A rendered view: color, z-depth and silhouette images, and the truncated-tile count."""
+
+    rgb: Float[Array, "*batch h w 3"]
+    depth: Float[Array, "*batch h w"]
+    silhouette: Float[Array, "*batch h w"]
+    overflow: Int[Array, "*batch"]
+
+
+class ProjectedGaussians(eqx.Module):
+    """Image-space splats: centers (px), screen radii (px), opacities, camera depths (m), validity."""
+
+    uv: Float[Array, "n 2"]
+    radius: Float[Array, " n"]
+    opacity: Float[Array, " n"]
+    depth: Float[Array, " n"]
+    valid: Bool[Array, " n"]
+
+
+class TileBins(eqx.Module):
+    """Front-to-back splat lists of every 16 x 16 tile, packed in one flat array."""
+
+    gaussian: Int[Array, " p"]  # splat index of each sorted pair
+    start: Int[Array, " t"]  # first pair of each tile
+    count: Int[Array, " t"]  # pairs kept for each tile (<= true count)
+    true_count: Int[Array, " t"]  # full list length of each tile (before any truncation)
+    tiles_x: int = eqx.field(static=True)
+    tiles_y: int = eqx.field(static=True)
+
+
+class Traversal(eqx.Module):
+    """Per-pixel state left by the forward traversal, enough to run it backwards."""
+
+    transmittance: Float[Array, "t 256"]  # final transmittance T
+    end: Int[Array, "t 256"]  # slots composited before the pixel's list ended
+    length: Int[Array, " t"]  # slots scanned per tile (list length, capped)
+
+
+# ---------------------------------------------------------------------------------- projection
+def project(gaussians: Gaussians, camera: Camera) -> ProjectedGaussians:
+    """Project Gaussians into the camera: ``u = fx x/z + cx``, ``v = fy y/z + cy``, ``r = f s / z``.
+
+    The screen radius uses the mean focal length ``f = (fx + fy) / 2``. Inactive Gaussians and those
+    with ``z <= near`` or ``z >= far`` are invalid (they touch no tile).
+    """
+    dtype = gaussians.dtype
+    rot = camera.rotation.astype(dtype)
+    trans = camera.translation.astype(dtype)
+    fx, fy = camera.fx.astype(dtype), camera.fy.astype(dtype)
+    cx, cy = camera.cx.astype(dtype), camera.cy.astype(dtype)
+    pc = gaussians.means @ rot.T + trans
+    z = pc[:, 2]
+    valid = (gaussians.mask > 0.5) & (z > camera.near) & (z < camera.far)
+    zs = jnp.where(valid, z, 1.0)
+    u = fx * pc[:, 0] / zs + cx
+    v = fy * pc[:, 1] / zs + cy
+    radius = 0.5 * (fx + fy) * jnp.exp(gaussians.log_scales) / zs
+    opacity = jax.nn.sigmoid(gaussians.logit_opacities)
+    return ProjectedGaussians(jnp.stack([u, v], -1), radius, opacity, z, valid)
+
+
+def _tile_rects(proj: ProjectedGaussians, tiles_x: int, tiles_y: int):
+    """Inclusive tile rectangle of every splat's opacity-aware square, and whether it touches any tile."""
+    o = proj.opacity
+    touches = proj.valid & (o > ALPHA_MIN)
+    ext = proj.radius * jnp.sqrt(2.0 * jnp.log(jnp.maximum(255.0 * o, 1.0)))
+    u, v = proj.uv[:, 0], proj.uv[:, 1]
+
+    def span(center, n):
+        lo = jnp.floor(jnp.clip((center - ext) / TILE, -1.0, n)).astype(jnp.int32)
+        hi = jnp.floor(jnp.clip((center + ext) / TILE, -1.0, n)).astype(jnp.int32)
+        return lo, hi
+
+    x0, x1 = span(u, tiles_x)
+    y0, y1 = span(v, tiles_y)
+    finite = jnp.isfinite(u) & jnp.isfinite(v) & jnp.isfinite(ext)
+    touches = touches & finite & (x1 >= 0) & (x0 < tiles_x) & (y1 >= 0) & (y0 < tiles_y)
+    x0, x1 = jnp.clip(x0, 0, tiles_x - 1), jnp.clip(x1, 0, tiles_x - 1)
+    y0, y1 = jnp.clip(y0, 0, tiles_y - 1), jnp.clip(y1, 0, tiles_y - 1)
+    return x0, x1, y0, y1, touches
+
+
+def _tile_grid(width: int, height: int) -> tuple[int, int]:
+    return -(-width // TILE), -(-height // TILE)
+
+
+def count_pairs(proj: ProjectedGaussians, width: int, height: int) -> Int[Array, ""]:
+    """Number of (tile, splat) pairs: the sum of every splat's tile-rectangle area."""
+    tiles_x, tiles_y = _tile_grid(width, height)
+    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y)
+    area = jnp.where(touches, (x1 - x0 + 1) * (y1 - y0 + 1), 0)
+    return jnp.sum(area)
+
+
+def _bucket(n: int) -> int:
+    return max(MIN_PAIR_CAPACITY, 1 << max(int(n) - 1, 0).bit_length())
+
+
+@functools.partial(jax.jit, static_argnames=())
+def _max_pairs(gaussians: Gaussians, cameras: Camera) -> Int[Array, ""]:
+    def one(cam):
+        return count_pairs(project(gaussians, cam), cam.width, cam.height)
+
+    if cameras.batch_shape:
+        return jnp.max(jax.vmap(one)(cameras))
+    return one(cameras)
+
+
+def pair_capacity(gaussians: Gaussians, cameras: Camera, *, headroom: float = 1.0) -> int:
+    """The pair capacity that renders ``cameras`` (one or stacked) completely: a power-of-two bucket.
+
+    Call it outside ``jit`` and pass the result as ``render(..., pair_capacity=...)`` to render
+    completely inside a caller's ``jit``/``vmap``; ``headroom > 1`` leaves room for Gaussians that
+    move or grow during optimization.
+    """
+    return _bucket(math.ceil(int(_max_pairs(gaussians, cameras)) * headroom))
+
+
+def bin_tiles(
+    proj: ProjectedGaussians, width: int, height: int, capacity: int
+) -> TileBins:
+    """Sort (tile, splat) pairs by tile, then by depth (ties: lower index first), in ``capacity`` slots.
+
+    Pairs beyond ``capacity`` are dropped; ``true_count`` keeps every tile's full list length so
+    that truncation is counted exactly.
+    """
+    tiles_x, tiles_y = _tile_grid(width, height)
+    n_tiles = tiles_x * tiles_y
+    n = proj.depth.shape[0]
+    if n_tiles * max(n, 1) >= 2**32 - 1:
+        raise ValueError(
+            f"bin_tiles: {n_tiles} tiles x {n} Gaussians overflows the 32-bit sort key; "
+            "render at a lower resolution or in parts"
+        )
+    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y)
+    w = x1 - x0 + 1
+    area = jnp.where(touches, w * (y1 - y0 + 1), 0)
+    incl = jnp.cumsum(area)
+    total = incl[-1] if n else jnp.zeros((), jnp.int32)
+    excl = incl - area
+
+    # Pair k belongs to the splat whose [excl, incl) range holds k.
+    k = jnp.arange(capacity, dtype=jnp.int32)
+    g = jnp.clip(jnp.searchsorted(incl, k, side="right"), 0, max(n - 1, 0)).astype(jnp.int32)
+    local = k - excl[g]
+    tile = (y0[g] + local // w[g]) * tiles_x + (x0[g] + local % w[g])
+
+    order = jnp.argsort(jnp.where(touches, proj.depth, jnp.inf), stable=True).astype(jnp.int32)
+    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+    nn = jnp.uint32(max(n, 1))
+    key = tile.astype(jnp.uint32) * nn + rank[g].astype(jnp.uint32)
+    key = jnp.where(k < total, key, jnp.uint32(2**32 - 1))
+    key = jnp.sort(key)
+    gaussian = order[(key % nn).astype(jnp.int32)]
+    bounds = jnp.searchsorted(key, jnp.arange(n_tiles + 1, dtype=jnp.uint32) * nn).astype(jnp.int32)
+    start, count = bounds[:-1], bounds[1:] - bounds[:-1]
+
+    # Full per-tile counts from a 2D difference array of the splats' tile rectangles.
+    one = touches.astype(jnp.int32)
+    diff = jnp.zeros((tiles_y + 1, tiles_x + 1), jnp.int32)
+    diff = diff.at[y0, x0].add(one).at[y0, x1 + 1].add(-one)
+    diff = diff.at[y1 + 1, x0].add(-one).at[y1 + 1, x1 + 1].add(one)
+    true_count = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:tiles_y, :tiles_x].reshape(-1)
+    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y)
+
+
+# ---------------------------------------------------------------------------------- traversal
+def _pixel_grid(tiles_x: int, tiles_y: int, dtype) -> tuple[Array, Array]:
+    """Pixel-center coordinates (t, 256) of every tile's pixels, row-major within the tile."""
+    iy, ix = np.divmod(np.arange(TILE * TILE), TILE)
+    ty, tx = np.divmod(np.arange(tiles_x * tiles_y), tiles_x)
+    px = (tx[:, None] * TILE + ix[None, :] + 0.5).astype(np.float64)
+    py = (ty[:, None] * TILE + iy[None, :] + 0.5).astype(np.float64)
+    return jnp.asarray(px, dtype), jnp.asarray(py, dtype)
+
+
+def _tiles_to_image(x: Array, tiles_x: int, tiles_y: int, width: int, height: int) -> Array:
+    """(t, 256, ...) tile-major pixels to an (h, w, ...) image."""
+    rest = x.shape[2:]
+    x = x.reshape((tiles_y, tiles_x, TILE, TILE) + rest)
+    x = jnp.moveaxis(x, 2, 1).reshape((tiles_y * TILE, tiles_x * TILE) + rest)
+    return x[:height, :width]
+
+
+def _image_to_tiles(x: Array, tiles_x: int, tiles_y: int) -> Array:
+    """Inverse of :func:`_tiles_to_image` (zero padding to whole tiles)."""
+    h, w = x.shape[:2]
+    rest = x.shape[2:]
+    pad = [(0, tiles_y * TILE - h), (0, tiles_x * TILE - w)] + [(0, 0)] * len(rest)
+    x = jnp.pad(x, pad).reshape((tiles_y, TILE, tiles_x, TILE) + rest)
+    return jnp.moveaxis(x, 2, 1).reshape((tiles_y * tiles_x, TILE * TILE) + rest)
+
+
+class _Slot(eqx.Module):
+    """One list slot of every tile, evaluated at every pixel of the tile."""
+
+    gid: Int[Array, " t"]  # splat index per tile
+    in_list: Bool[Array, " t"]  # the tile's list reaches this slot
+    dx: Float[Array, "t 256"]  # pixel center - splat center, x (px)
+    dy: Float[Array, "t 256"]
+    radius: Float[Array, " t"]
+    opacity: Float[Array, " t"]
+    gauss: Float[Array, "t 256"]  # exp(-d^2 / (2 r^2))
+    alpha: Float[Array, "t 256"]  # min(0.99, o * gauss), 0 past the list's end
+    features: Float[Array, "f t"]
+
+
+def _slot(j, bins: TileBins, length, uv, radius, opacity, features_t, px, py):
+    idx = jnp.clip(bins.start + j, 0, bins.gaussian.shape[0] - 1)
+    in_list = (j >= 0) & (j < length)
+    gid = jnp.where(in_list, bins.gaussian[idx], 0)
+    u, v, r, o = uv[gid, 0], uv[gid, 1], radius[gid], opacity[gid]
+    dx = px - u[:, None]
+    dy = py - v[:, None]
+    gauss = jnp.exp(-(dx * dx + dy * dy) * (0.5 / (r * r))[:, None])
+    alpha = jnp.minimum(ALPHA_MAX, o[:, None] * gauss)
+    alpha = jnp.where(in_list[:, None], alpha, 0.0)
+    return _Slot(gid, in_list, dx, dy, r, o, gauss, alpha, features_t[:, gid])
+
+
+def _list_length(bins: TileBins, tile_capacity: int | None):
+    return bins.count if tile_capacity is None else jnp.minimum(bins.count, tile_capacity)
+
+
+def _chunked_loop(n_steps, step, state):
+    """``state = step(i, state)`` for ``i < n_steps`` (traced), CHUNK unrolled steps per iteration.
+
+    Steps past ``n_steps`` must be no-ops (they only run to fill the last chunk).
+    """
+
+    def body(carry):
+        i0, st = carry
+        st = jax.lax.fori_loop(0, CHUNK, lambda k, s: step(i0 + k, s), st, unroll=True)
+        return i0 + CHUNK, st
+
+    return jax.lax.while_loop(lambda c: c[0] < n_steps, body, (jnp.int32(0), state))[1]
+
+
+def forward_traversal(
+    proj: ProjectedGaussians,
+    features: Float[Array, "n f"],
+    bins: TileBins,
+    *,
+    tile_capacity: int | None = None,
+    entropy: bool = False,
+) -> tuple[Float[Array, "f t 256"], Traversal, Float[Array, "f t 256"] | None]:
+    """Front-to-back compositing of ``features`` over every tile's list: ``sum_i w_i f_i``.
+
+    ``w_i = alpha_i T_i``. With ``entropy=True`` it also accumulates ``sum_i w_i log(w_i) f_i``
+    (ray entropy of the normalized weights, SPEC 8). Returns feature-major, tile-major pixel sums
+    and the :class:`Traversal` state that :func:`reverse_traversal` needs.
+    """
+    dtype = features.dtype
+    px, py = _pixel_grid(bins.tiles_x, bins.tiles_y, dtype)
+    n_tiles, n_feat = px.shape[0], features.shape[1]
+    length = _list_length(bins, tile_capacity)
+    max_len = jnp.max(length)
+    radius = jnp.where(proj.valid, proj.radius, 1.0)
+    features_t = features.T
+
+    def step(j, state):
+        trans, acc, ent, alive, end = state
+        s = _slot(j, bins, length, proj.uv, radius, proj.opacity, features_t, px, py)
+        hit = alive & (s.alpha >= ALPHA_MIN)
+        t_next = trans * (1.0 - s.alpha)
+        stop = hit & (t_next < TRANSMITTANCE_MIN)
+        comp = hit & ~stop
+        w = jnp.where(comp, s.alpha * trans, 0.0)
+        acc = tuple(a + w * s.features[f][:, None] for f, a in enumerate(acc))
+        if entropy:
+            wlogw = jnp.where(comp, w * jnp.log(jnp.where(comp, w, 1.0)), 0.0)
+            ent = tuple(e + wlogw * s.features[f][:, None] for f, e in enumerate(ent))
+        end = jnp.where(stop, j, end)
+        return jnp.where(comp, t_next, trans), acc, ent, alive & ~stop, end
+
+    def chunk(carry):
+        j0, state = carry
+        state = jax.lax.fori_loop(0, CHUNK, lambda i, st: step(j0 + i, st), state, unroll=True)
+        return j0 + CHUNK, state
+
+    def more(carry):
+        j0, (_, _, _, alive, _) = carry
+        return (j0 < max_len) & jnp.any(alive & (j0 < length)[:, None])
+
+    trans = jnp.ones((n_tiles, TILE * TILE), dtype)
+    acc = tuple(jnp.zeros((n_tiles, TILE * TILE), dtype) for _ in range(n_feat))
+    ent = acc if entropy else ()
+    alive = jnp.ones((n_tiles, TILE * TILE), bool)
+    end = jnp.broadcast_to(length[:, None], (n_tiles, TILE * TILE)).astype(jnp.int32)
+    _, (trans, acc, ent, _, end) = jax.lax.while_loop(more, chunk, (jnp.int32(0), (trans, acc, ent, alive, end)))
+    end = jnp.minimum(end, length[:, None])
+    return jnp.stack(acc), Traversal(trans, end, length), (jnp.stack(ent) if entropy else None)
+
+
+class SlotContext(eqx.Module):
+    """What the reverse traversal knows at one slot, for every pixel of every tile.
+
+    ``contrib`` marks pixels where the splat was composited, ``weight = alpha T`` its compositing
+    weight, ``after`` the features composited behind it (``sum_{k after} w_k f_k``), so that
+    ``d out_f / d alpha = f T - after_f / (1 - alpha)`` (:meth:`d_alpha`). ``dalpha_dtheta``
+    holds ``d alpha / d (u, v, r, o)`` (zero where alpha is clamped at 0.99).
+    """
+
+    slot: _Slot
+    contrib: Bool[Array, "t 256"]
+    trans: Float[Array, "t 256"]  # transmittance before the slot
+    one_minus: Float[Array, "t 256"]  # 1 - alpha where composited, else 1
+    weight: Float[Array, "t 256"]
+    after: tuple[Float[Array, "t 256"], ...]  # one per feature
+    dalpha_dtheta: tuple[Float[Array, "t 256"], ...]
+
+    def d_alpha(self, f: int) -> Float[Array, "t 256"]:
+        """``d out_f / d alpha`` of this slot's splat at every pixel."""
+        d = self.slot.features[f][:, None] * self.trans - self.after[f] / self.one_minus
+        return jnp.where(self.contrib, d, 0.0)
+
+
+def reverse_traversal(
+    proj: ProjectedGaussians,
+    features: Float[Array, "n f"],
+    bins: TileBins,
+    trav: Traversal,
+    slot_fn: Callable[[SlotContext], Float[Array, "t k"]],
+    n_out: int,
+) -> Float[Array, "n k"]:
+    """Back-to-front pass over the composited slots; ``slot_fn`` reduces each slot over its pixels.
+
+    The transmittance is rebuilt backwards from its final value, ``T_i = T_{i+1} / (1 - alpha_i)``.
+    ``slot_fn`` maps a :class:`SlotContext` to per-tile rows ``(t, n_out)`` that are summed into the
+    slot's splat, giving an ``(n, n_out)`` array (a VJP, a Fisher second moment, ...).
+    """
+    dtype = features.dtype
+    px, py = _pixel_grid(bins.tiles_x, bins.tiles_y, dtype)
+    n = features.shape[0]
+    radius = jnp.where(proj.valid, proj.radius, 1.0)
+    features_t = features.T
+    max_end = jnp.max(trav.end)
+
+    def step(i, state):
+        trans, after, out = state
+        j = max_end - 1 - i
+        s = _slot(j, bins, trav.length, proj.uv, radius, proj.opacity, features_t, px, py)
+        contrib = (j < trav.end) & (s.alpha >= ALPHA_MIN)
+        one_minus = jnp.where(contrib, 1.0 - s.alpha, 1.0)
+        t_before = trans / one_minus
+        weight = jnp.where(contrib, s.alpha * t_before, 0.0)
+        unclamped = contrib & (s.opacity[:, None] * s.gauss < ALPHA_MAX)
+        a = jnp.where(unclamped, s.alpha, 0.0)  # d alpha / d log-gauss
+        inv_r2 = (1.0 / (s.radius * s.radius))[:, None]
+        dalpha_dtheta = (
+            a * s.dx * inv_r2,
+            a * s.dy * inv_r2,
+            a * (s.dx * s.dx + s.dy * s.dy) * inv_r2 / s.radius[:, None],
+            jnp.where(unclamped, s.gauss, 0.0),
+        )
+        ctx = SlotContext(s, contrib, t_before, one_minus, weight, after, dalpha_dtheta)
+        rows = jnp.where(s.in_list[:, None], slot_fn(ctx), 0.0)
+        out = out.at[s.gid].add(rows)
+        after = tuple(a + weight * s.features[f][:, None] for f, a in enumerate(after))
+        return jnp.where(contrib, t_before, trans), after, out
+
+    after = tuple(jnp.zeros(trav.transmittance.shape, dtype) for _ in range(features.shape[1]))
+    out = jnp.zeros((n, n_out), dtype)
+    _, _, out = _chunked_loop(max_end, step, (trav.transmittance, after, out))
+    return out
+
+
+# ---------------------------------------------------------------------------------- composite
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def _composite(uv, radius, opacity, features, static_arrays, tile_capacity):
+    depth, valid, bins = static_arrays
+    proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
+    acc, _, _ = forward_traversal(proj, features, bins, tile_capacity=tile_capacity)
+    return acc
+
+
+def _composite_fwd(uv, radius, opacity, features, static_arrays, tile_capacity):
+    depth, valid, bins = static_arrays
+    proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
+    acc, trav, _ = forward_traversal(proj, features, bins, tile_capacity=tile_capacity)
+    return acc, (uv, radius, opacity, features, static_arrays, trav)
+
+
+def _composite_bwd(tile_capacity, res, g_acc):
+    uv, radius, opacity, features, static_arrays, trav = res
+    depth, valid, bins = static_arrays
+    proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
+    n_feat = features.shape[1]
+
+    g = tuple(g_acc)  # cotangent of each composited feature, (t, 256) each
+
+    def slot_fn(ctx: SlotContext):
+        f_i = ctx.slot.features
+        g_feat_t = sum(gf * f_i[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
+        g_after = sum(gf * a for gf, a in zip(g, ctx.after))
+        g_alpha = jnp.where(ctx.contrib, g_feat_t * ctx.trans - g_after / ctx.one_minus, 0.0)
+        g_theta = [jnp.sum(g_alpha * d, 1) for d in ctx.dalpha_dtheta]
+        g_feat = [jnp.sum(ctx.weight * gf, 1) for gf in g]
+        return jnp.stack(g_theta + g_feat, -1)
+
+    out = reverse_traversal(proj, features, bins, trav, slot_fn, 4 + n_feat)
+    out = jnp.where(valid[:, None], out, 0.0)
+    return out[:, :2], out[:, 2], out[:, 3], out[:, 4:], None
+
+
+_composite.defvjp(_composite_fwd, _composite_bwd)
+
+
+def composite(
+    proj: ProjectedGaussians,
+    features: Float[Array, "n f"],
+    bins: TileBins,
+    width: int,
+    height: int,
+    *,
+    tile_capacity: int | None = None,
+) -> Float[Array, "h w f"]:
+    """Differentiable ``sum_i w_i f_i`` image of per-splat features (custom VJP, reverse traversal)."""
+    static_arrays = (
+        jax.lax.stop_gradient(proj.depth),
+        proj.valid,
+        jax.tree.map(jax.lax.stop_gradient, bins),
+    )
+    acc = _composite(proj.uv, proj.radius, proj.opacity, features, static_arrays, tile_capacity)
+    return _tiles_to_image(jnp.moveaxis(acc, 0, -1), bins.tiles_x, bins.tiles_y, width, height)
+
+
+def _overflow(bins: TileBins, tile_capacity: int | None) -> Int[Array, ""]:
+    kept = _list_length(bins, tile_capacity)
+    return jnp.sum(kept < bins.true_count).astype(jnp.int32)
+
+
+def _is_traced(*trees) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
+def _resolve_capacity(gaussians, camera, pair_cap):
+    if pair_cap is not None:
+        return int(pair_cap)
+    if _is_traced(gaussians, camera) or camera.batch_shape:
+        # Inside a caller's jit/vmap the list lengths are unknown: a generous default; any
+        # truncation shows in ``overflow``. Pass ``pair_capacity(...)`` to be exact.
+        return _bucket(8 * gaussians.capacity)
+    return pair_capacity(gaussians, camera)
+
+
+@functools.partial(jax.jit, static_argnames=("tile_capacity", "pair_cap"))
+def _render(gaussians: Gaussians, camera: Camera, extra, tile_capacity, pair_cap):
+    proj = project(gaussians, camera)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap)
+    feats = [gaussians.rgb, proj.depth[:, None], jnp.ones_like(proj.depth)[:, None]]
+    if extra is not None:
+        feats.append(extra)
+    image = composite(
+        proj, jnp.concatenate(feats, -1), bins, camera.width, camera.height, tile_capacity=tile_capacity
+    )
+    return image, _overflow(bins, tile_capacity)
+
+
+def _check_render_args(gaussians, camera, tile_capacity):
+    if not isinstance(gaussians, Gaussians):
+        raise TypeError(f"render: expected Gaussians, got {type(gaussians).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"render: expected a Camera, got {type(camera).__name__}")
+    if tile_capacity is not None and (not isinstance(tile_capacity, (int, np.integer)) or tile_capacity < 1):
+        raise ValueError(f"render: tile_capacity must be a positive integer or None, got {tile_capacity!r}")
+
+
+def render(
+    gaussians: Gaussians,
+    camera: Camera,
+    *,
+    tile_capacity: int | None = None,
+    pair_capacity: int | None = None,
+) -> RenderOutput:
+    """Render RGB, z-depth and silhouette of the Gaussians seen by ``camera`` (SPEC 4).
+
+    Complete by default: every tile's list is composited until its pixels end. ``tile_capacity``
+    caps the list length (for speed studies); ``overflow`` counts the tiles it truncated. A stacked
+    camera renders a batch (vmap). ``pair_capacity`` fixes the static size of the tile lists; it is
+    computed exactly when called eagerly, and must be given (from :func:`pair_capacity`) to stay
+    complete inside a caller's ``jit``/``vmap``, where a generous default is used otherwise.
+    """
+    _check_render_args(gaussians, camera, tile_capacity)
+    cap = _resolve_capacity(gaussians, camera, pair_capacity)
+    if camera.batch_shape:
+        image, overflow = jax.vmap(lambda c: _render(gaussians, c, None, tile_capacity, cap))(camera)
+    else:
+        image, overflow = _render(gaussians, camera, None, tile_capacity, cap)
+    return RenderOutput(image[..., :3], image[..., 3], image[..., 4], overflow)
+
+
+def render_features(
+    gaussians: Gaussians,
+    camera: Camera,
+    features: Float[Array, "n f"],
+    *,
+    tile_capacity: int | None = None,
+    pair_capacity: int | None = None,
+) -> tuple[RenderOutput, Float[Array, "h w f"]]:
+    """Render as :func:`render` and also composite extra per-Gaussian ``features`` (e.g. uncertainty)."""
+    _check_render_args(gaussians, camera, tile_capacity)
+    features = jnp.asarray(features, gaussians.dtype)
+    if features.ndim != 2 or features.shape[0] != gaussians.capacity:
+        raise ValueError(f"render_features: features must have shape ({gaussians.capacity}, F), got {features.shape}")
+    cap = _resolve_capacity(gaussians, camera, pair_capacity)
+    image, overflow = _render(gaussians, camera, features, tile_capacity, cap)
+    out = RenderOutput(image[..., :3], image[..., 3], image[..., 4], overflow)
+    return out, image[..., 5:]
