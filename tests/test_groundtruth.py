@@ -211,6 +211,33 @@ def test_real_meshes_depth_matches_raycasting(file, up):
                 assert rgb[depth > 0].std() > 5.0
 
 
+def test_pyrender_quirk_back_faces_have_depth():
+    """A single triangle pair facing away from the camera still has depth (DEPTH_ONLY would cull it)."""
+    quad = trimesh.Trimesh([[-1, -1, 0], [-1, 1, 0], [1, 1, 0], [1, -1, 0]], [[0, 1, 2], [0, 2, 3]], process=False)
+    assert quad.face_normals[0, 2] < 0  # faces down, away from a camera above
+    s = scenes.Scene("quad", quad, np.zeros((0, 3)), -1.0)
+    with RGBDRenderer(s) as r:
+        cam = look_at([0.1, -0.2, 2.0], [0.0, 0.0, 0.0], up=(0, 1, 0), width=32, height=32, fov_deg=40.0)
+        _, depth = r.render(cam)
+    ref, _ = raycast_depth(quad, cam)
+    assert (depth > 0).mean() == 1.0
+    assert_consistent(depth, ref, "back-facing quad")
+
+
+def test_pyrender_quirk_closing_one_renderer_keeps_others(scene, renderer):
+    cam = look_at([1.0, 1.0, 1.5], [3.0, 3.0, 0.3], width=32, height=32)
+    _, before = renderer.render(cam)
+    other = RGBDRenderer(scene)
+    other.render(cam)
+    other.close()
+    other.close()  # idempotent
+    with pytest.raises(ValueError, match="closed"):
+        other.render(cam)
+    _, after = renderer.render(cam)  # pyrender's own delete() would have terminated the EGL display
+    np.testing.assert_array_equal(before, after)
+    assert np.isfinite(renderer._scene.bounds).all()  # np.infty path avoided: bounds precomputed
+
+
 # --------------------------------------------------------------------------- distances
 def test_surface_distance_against_dense_samples(scene):
     obstacles = scene.obstacle_mesh()
