@@ -116,8 +116,12 @@ class RGBDRenderer:
         with _GL_LOCK:
             self._renderer = pyrender.OffscreenRenderer(64, 64)
         self._closed = False
-        #: Offset (columns, rows) in pixels of the depth sample from the pixel center, measured here.
-        self.depth_offset: tuple[float, float] = measure_depth_sample_offset(self._renderer)
+        try:
+            #: Offset (columns, rows) in pixels of the depth sample from the pixel center, measured here.
+            self.depth_offset: tuple[float, float] = measure_depth_sample_offset(self._renderer)
+        except BaseException:
+            self.close()
+            raise
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -394,6 +398,8 @@ def sample_candidate_cameras(
         if around != "path":
             raise ValueError(f"sample_candidate_cameras: around must be 'path' or a 3D point, got {around!r}")
         anchors = scene.path
+        if len(anchors) == 0:
+            raise ValueError(f"sample_candidate_cameras: scene {scene.name!r} has no path; pass around=<3D point>")
     else:
         point = np.asarray(around, dtype=np.float64)
         if point.shape != (3,) or not np.all(np.isfinite(point)):

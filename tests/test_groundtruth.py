@@ -336,5 +336,8 @@ def test_candidates_bad_arguments(scene):
         sample_candidate_cameras(scene, 3, heights=(2.0, 1.0))
     with pytest.raises(ValueError, match="around"):
         sample_candidate_cameras(scene, 3, around=[np.nan, 0, 0])
+    no_path = scenes.Scene("no_path", scene.mesh, np.zeros((0, 3)), scene.floor_height)
+    with pytest.raises(ValueError, match="no path"):
+        sample_candidate_cameras(no_path, 3)
     with pytest.raises(ValueError, match="found only"):  # a point far outside the scene
         sample_candidate_cameras(scene, 3, around=[50.0, 50.0, 1.0], radius=1.0, max_rounds=3)
