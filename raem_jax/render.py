@@ -185,6 +185,33 @@ def pair_capacity(gaussians: Gaussians, cameras: Camera, *, headroom: float = 1.
     return _bucket(math.ceil(int(_max_pairs(gaussians, cameras)) * headroom))
 
 
+def depth_order(depth: Float[Array, " n"], valid: Bool[Array, " n"]) -> Int[Array, " n"]:
+    """Front-to-back order of splats (valid ones first), ties by index: a stable argsort of depth.
+
+    An LSD radix sort whose passes are single-array 32-bit sorts of (digit, position) keys, several
+    times cheaper on XLA's CPU backend than a key-value sort. Depths are compared on the 31-bit
+    pattern of their float32 value, truncated to ``passes * (32 - ceil(log2 n))`` bits: exact for
+    n <= 65536; to a relative 4e-6 (about 0.01 mm at 3 m) up to 2^19 splats and better than 1e-6
+    up to 2^21 (three passes); depths closer than that are ordered by index.
+    """
+    n = depth.shape[0]
+    pos_bits = max(1, (n - 1).bit_length())
+    digit_bits = 32 - pos_bits
+    if digit_bits < 8:
+        raise ValueError(f"depth_order: {n} splats are too many for 32-bit sort keys")
+    passes = 2 if n <= 2**19 else 3
+    key_bits = min(31, passes * digit_bits)
+    bits = jax.lax.bitcast_convert_type(jnp.abs(depth).astype(jnp.float32), jnp.uint32)  # 31 bits
+    q = jnp.where(valid, bits >> (31 - key_bits), jnp.uint32(2**key_bits - 1))
+    pos = jnp.arange(n, dtype=jnp.uint32)
+    mask = jnp.uint32(2**pos_bits - 1)
+    order = jnp.arange(n, dtype=jnp.int32)
+    for shift in range(0, key_bits, digit_bits):
+        digit = (q[order] >> shift) & jnp.uint32(2 ** min(digit_bits, key_bits - shift) - 1)
+        order = order[(jnp.sort((digit << pos_bits) | pos) & mask).astype(jnp.int32)]
+    return order
+
+
 def bin_tiles(
     proj: ProjectedGaussians, width: int, height: int, capacity: int
 ) -> TileBins:
@@ -208,20 +235,23 @@ def bin_tiles(
     total = incl[-1] if n else jnp.zeros((), jnp.int32)
     excl = incl - area
 
-    # Pair k belongs to the splat whose [excl, incl) range holds k.
+    # Pair k belongs to the splat whose [excl, incl) range holds k: mark range starts, running max.
+    ids = jnp.arange(n, dtype=jnp.int32)
+    starts = jnp.zeros(capacity, jnp.int32).at[jnp.where(area > 0, excl, capacity)].max(ids, mode="drop")
+    g = jax.lax.cummax(starts)
     k = jnp.arange(capacity, dtype=jnp.int32)
-    g = jnp.clip(jnp.searchsorted(incl, k, side="right"), 0, max(n - 1, 0)).astype(jnp.int32)
     local = k - excl[g]
     tile = (y0[g] + local // w[g]) * tiles_x + (x0[g] + local % w[g])
 
-    order = jnp.argsort(jnp.where(touches, proj.depth, jnp.inf), stable=True).astype(jnp.int32)
-    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+    order = depth_order(proj.depth, touches)
+    rank = jnp.zeros(n, jnp.int32).at[order].set(ids)
     nn = jnp.uint32(max(n, 1))
     key = tile.astype(jnp.uint32) * nn + rank[g].astype(jnp.uint32)
     key = jnp.where(k < total, key, jnp.uint32(2**32 - 1))
     key = jnp.sort(key)
     gaussian = order[(key % nn).astype(jnp.int32)]
-    bounds = jnp.searchsorted(key, jnp.arange(n_tiles + 1, dtype=jnp.uint32) * nn).astype(jnp.int32)
+    bounds = jnp.searchsorted(key, jnp.arange(n_tiles + 1, dtype=jnp.uint32) * nn, method="scan_unrolled")
+    bounds = bounds.astype(jnp.int32)
     start, count = bounds[:-1], bounds[1:] - bounds[:-1]
 
     # Full per-tile counts from a 2D difference array of the splats' tile rectangles.
@@ -364,23 +394,23 @@ def forward_traversal(
 class SlotContext(eqx.Module):
     """What the reverse traversal knows at one slot, for every pixel of every tile.
 
-    ``contrib`` marks pixels where the splat was composited, ``weight = alpha T`` its compositing
-    weight, ``after`` the features composited behind it (``sum_{k after} w_k f_k``), so that
-    ``d out_f / d alpha = f T - after_f / (1 - alpha)`` (:meth:`d_alpha`). ``dalpha_dtheta``
-    holds ``d alpha / d (u, v, r, o)`` (zero where alpha is clamped at 0.99).
+    ``contrib`` marks pixels where the slot's splat was composited, ``trans`` is the transmittance
+    before it, ``weight = alpha T`` its compositing weight and ``dalpha_dtheta`` the derivatives
+    ``d alpha / d (u, v, r, o)`` (zero where alpha is clamped at 0.99). With ``after_f`` the sum of
+    ``w_k f_k`` over the slots behind this one (a carry of ``slot_fn``, see :meth:`d_alpha`),
+    ``d out_f / d alpha = f T - after_f / (1 - alpha)``.
     """
 
     slot: _Slot
     contrib: Bool[Array, "t 256"]
-    trans: Float[Array, "t 256"]  # transmittance before the slot
+    trans: Float[Array, "t 256"]
     one_minus: Float[Array, "t 256"]  # 1 - alpha where composited, else 1
     weight: Float[Array, "t 256"]
-    after: tuple[Float[Array, "t 256"], ...]  # one per feature
     dalpha_dtheta: tuple[Float[Array, "t 256"], ...]
 
-    def d_alpha(self, f: int) -> Float[Array, "t 256"]:
-        """``d out_f / d alpha`` of this slot's splat at every pixel."""
-        d = self.slot.features[f][:, None] * self.trans - self.after[f] / self.one_minus
+    def d_alpha(self, value: Float[Array, " t"], after: Float[Array, "t 256"]) -> Float[Array, "t 256"]:
+        """``d out / d alpha`` at every pixel for an output composited from per-splat ``value``."""
+        d = value[:, None] * self.trans - after / self.one_minus
         return jnp.where(self.contrib, d, 0.0)
 
 
@@ -389,14 +419,17 @@ def reverse_traversal(
     features: Float[Array, "n f"],
     bins: TileBins,
     trav: Traversal,
-    slot_fn: Callable[[SlotContext], Float[Array, "t k"]],
+    slot_fn: Callable,
+    carry_init,
     n_out: int,
 ) -> Float[Array, "n k"]:
-    """Back-to-front pass over the composited slots; ``slot_fn`` reduces each slot over its pixels.
+    """Back-to-front pass over the composited slots, reducing every slot over its pixels.
 
     The transmittance is rebuilt backwards from its final value, ``T_i = T_{i+1} / (1 - alpha_i)``.
-    ``slot_fn`` maps a :class:`SlotContext` to per-tile rows ``(t, n_out)`` that are summed into the
-    slot's splat, giving an ``(n, n_out)`` array (a VJP, a Fisher second moment, ...).
+    ``slot_fn(ctx, carry) -> (rows, carry)`` maps a :class:`SlotContext` and its own carry (a pytree
+    of ``(t, 256)`` pixel arrays, e.g. the features composited behind the slot) to per-tile rows
+    ``(t, n_out)``; the rows are summed into the slot's splat, giving an ``(n, n_out)`` array (a
+    VJP, a Fisher second moment, ...).
     """
     dtype = features.dtype
     px, py = _pixel_grid(bins.tiles_x, bins.tiles_y, dtype)
@@ -406,7 +439,7 @@ def reverse_traversal(
     max_end = jnp.max(trav.end)
 
     def step(i, state):
-        trans, after, out = state
+        trans, carry, out = state
         j = max_end - 1 - i
         s = _slot(j, bins, trav.length, proj.uv, radius, proj.opacity, features_t, px, py)
         contrib = (j < trav.end) & (s.alpha >= ALPHA_MIN)
@@ -422,15 +455,13 @@ def reverse_traversal(
             a * (s.dx * s.dx + s.dy * s.dy) * inv_r2 / s.radius[:, None],
             jnp.where(unclamped, s.gauss, 0.0),
         )
-        ctx = SlotContext(s, contrib, t_before, one_minus, weight, after, dalpha_dtheta)
-        rows = jnp.where(s.in_list[:, None], slot_fn(ctx), 0.0)
-        out = out.at[s.gid].add(rows)
-        after = tuple(a + weight * s.features[f][:, None] for f, a in enumerate(after))
-        return jnp.where(contrib, t_before, trans), after, out
+        ctx = SlotContext(s, contrib, t_before, one_minus, weight, dalpha_dtheta)
+        rows, carry = slot_fn(ctx, carry)
+        out = out.at[s.gid].add(jnp.where(s.in_list[:, None], rows, 0.0))
+        return jnp.where(contrib, t_before, trans), carry, out
 
-    after = tuple(jnp.zeros(trav.transmittance.shape, dtype) for _ in range(features.shape[1]))
     out = jnp.zeros((n, n_out), dtype)
-    _, _, out = _chunked_loop(max_end, step, (trav.transmittance, after, out))
+    _, _, out = _chunked_loop(max_end, step, (trav.transmittance, carry_init, out))
     return out
 
 
@@ -458,16 +489,16 @@ def _composite_bwd(tile_capacity, res, g_acc):
 
     g = tuple(g_acc)  # cotangent of each composited feature, (t, 256) each
 
-    def slot_fn(ctx: SlotContext):
+    def slot_fn(ctx: SlotContext, g_after):
+        # The loss's cotangent contracted with the features behind the slot is one carry.
         f_i = ctx.slot.features
-        g_feat_t = sum(gf * f_i[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
-        g_after = sum(gf * a for gf, a in zip(g, ctx.after))
-        g_alpha = jnp.where(ctx.contrib, g_feat_t * ctx.trans - g_after / ctx.one_minus, 0.0)
+        g_value = sum(gf * f_i[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
+        g_alpha = jnp.where(ctx.contrib, g_value * ctx.trans - g_after / ctx.one_minus, 0.0)
         g_theta = [jnp.sum(g_alpha * d, 1) for d in ctx.dalpha_dtheta]
         g_feat = [jnp.sum(ctx.weight * gf, 1) for gf in g]
-        return jnp.stack(g_theta + g_feat, -1)
+        return jnp.stack(g_theta + g_feat, -1), g_after + ctx.weight * g_value
 
-    out = reverse_traversal(proj, features, bins, trav, slot_fn, 4 + n_feat)
+    out = reverse_traversal(proj, features, bins, trav, slot_fn, jnp.zeros_like(trav.transmittance), 4 + n_feat)
     out = jnp.where(valid[:, None], out, 0.0)
     return out[:, :2], out[:, 2], out[:, 3], out[:, 4:], None
 

@@ -1,0 +1,388 @@
+"""Renderer against a dense front-to-back reference (every pixel against every Gaussian)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from raem_jax import Camera, Gaussians, look_at, stack_cameras
+from raem_jax.render import (
+    ALPHA_MIN,
+    RenderOutput,
+    bin_tiles,
+    depth_order,
+    pair_capacity,
+    project,
+    render,
+    render_features,
+)
+
+
+# ------------------------------------------------------------------------------ references
+def dense_numpy(g: Gaussians, cam: Camera) -> np.ndarray:
+    """Float64 dense composite (H, W, 5: rgb, depth, silhouette) with SPEC 4's constants."""
+    means = np.asarray(g.means, np.float64)
+    w2c = np.asarray(cam.w2c, np.float64)
+    fx, fy, cx, cy = (float(np.asarray(x)) for x in (cam.fx, cam.fy, cam.cx, cam.cy))
+    pc = means @ w2c[:3, :3].T + w2c[:3, 3]
+    z = pc[:, 2]
+    ok = (z > cam.near) & (z < cam.far) & (np.asarray(g.mask) > 0.5)
+    o = 1.0 / (1.0 + np.exp(-np.asarray(g.logit_opacities, np.float64)))
+    ok &= o > ALPHA_MIN
+    order = np.argsort(np.where(ok, z, np.inf), kind="stable")
+    uu, vv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    trans = np.ones_like(uu)
+    out = np.zeros(uu.shape + (5,))
+    alive = np.ones(uu.shape, bool)
+    f = 0.5 * (fx + fy)
+    rgb = np.asarray(g.rgb, np.float64)
+    sig = np.exp(np.asarray(g.log_scales, np.float64))
+    for i in order:
+        if not ok[i]:
+            continue
+        u, v, r = fx * pc[i, 0] / z[i] + cx, fy * pc[i, 1] / z[i] + cy, f * sig[i] / z[i]
+        a = np.minimum(0.99, o[i] * np.exp(-((uu - u) ** 2 + (vv - v) ** 2) / (2 * r * r)))
+        hit = alive & (a >= ALPHA_MIN)
+        t_next = trans * (1 - a)
+        stop = hit & (t_next < 1e-4)
+        comp = hit & ~stop
+        w = np.where(comp, a * trans, 0.0)
+        out += w[..., None] * np.concatenate([rgb[i], [z[i], 1.0]])
+        trans = np.where(comp, t_next, trans)
+        alive &= ~stop
+    return out
+
+
+def _visible_order(g: Gaussians, cam: Camera) -> list[int]:
+    z = np.asarray(g.means @ cam.rotation.T + cam.translation)[:, 2]
+    o = 1.0 / (1.0 + np.exp(-np.asarray(g.logit_opacities)))
+    ok = (z > cam.near) & (np.asarray(g.mask) > 0.5) & (o > ALPHA_MIN)
+    return [int(i) for i in np.argsort(np.where(ok, z, np.inf), kind="stable") if ok[i]]
+
+
+def dense_jax(g: Gaussians, cam: Camera, order: list[int]):
+    """The same dense composite in JAX (autodiff reference for the custom VJP), in a fixed order."""
+    pc = g.means @ cam.rotation.T + cam.translation
+    z = pc[:, 2]
+    uu, vv = jnp.meshgrid(jnp.arange(cam.width) + 0.5, jnp.arange(cam.height) + 0.5)
+    o = jax.nn.sigmoid(g.logit_opacities)
+    f = 0.5 * (cam.fx + cam.fy)
+    u = cam.fx * pc[:, 0] / z + cam.cx
+    v = cam.fy * pc[:, 1] / z + cam.cy
+    r = f * jnp.exp(g.log_scales) / z
+    feats = jnp.concatenate([g.rgb, z[:, None], jnp.ones_like(z)[:, None]], 1)
+
+    def step(state, i):
+        trans, alive, out = state
+        a = jnp.minimum(0.99, o[i] * jnp.exp(-((uu - u[i]) ** 2 + (vv - v[i]) ** 2) / (2 * r[i] ** 2)))
+        hit = alive & (a >= ALPHA_MIN)
+        t_next = trans * (1 - a)
+        stop = hit & (t_next < 1e-4)
+        comp = hit & ~stop
+        w = jnp.where(comp, a * trans, 0.0)
+        out = out + w[..., None] * feats[i]
+        return (jnp.where(comp, t_next, trans), alive & ~stop, out), None
+
+    init = (jnp.ones_like(uu), jnp.ones(uu.shape, bool), jnp.zeros(uu.shape + (5,)))
+    (_, _, out), _ = jax.lax.scan(step, init, jnp.asarray(order, jnp.int32))
+    return out
+
+
+def random_scene(rng, n, *, sigma=(0.02, 0.2), depth=(1.5, 4.0), spread=1.0, dtype=jnp.float64):
+    means = np.c_[rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n), rng.uniform(*depth, n)]
+    return Gaussians(
+        jnp.asarray(means, dtype),
+        jnp.asarray(np.log(rng.uniform(*sigma, n)), dtype),
+        jnp.asarray(rng.normal(0.0, 2.0, n), dtype),
+        jnp.asarray(rng.uniform(0, 1, (n, 3)), dtype),
+    )
+
+
+def true_tile_counts(g: Gaussians, cam: Camera) -> np.ndarray:
+    """Per-tile list length by brute force: Gaussians whose opacity-aware square meets the tile."""
+    p = project(g, cam)
+    uv, r, o = np.asarray(p.uv), np.asarray(p.radius), np.asarray(p.opacity)
+    valid = np.asarray(p.valid) & (o > ALPHA_MIN)
+    ext = r * np.sqrt(2 * np.log(np.maximum(255 * o, 1.0)))
+    tx, ty = -(-cam.width // 16), -(-cam.height // 16)
+    counts = np.zeros((ty, tx), int)
+    for j in range(ty):
+        for i in range(tx):
+            meet = (uv[:, 0] + ext >= 16 * i) & (uv[:, 0] - ext < 16 * (i + 1))
+            meet &= (uv[:, 1] + ext >= 16 * j) & (uv[:, 1] - ext < 16 * (j + 1))
+            counts[j, i] = np.sum(valid & meet)
+    return counts.reshape(-1)
+
+
+def rotated_camera(width, height, seed):
+    rng = np.random.default_rng(seed)
+    eye = np.array([0.0, 0.0, 0.0]) + rng.normal(0, 0.3, 3)
+    target = np.array([0.0, 0.0, 2.5]) + rng.normal(0, 0.3, 3)
+    return look_at(eye, target, up=(0.3, -1.0, 0.1), width=width, height=height, fov_deg=70.0)
+
+
+CAMERAS = {
+    "identity": lambda w, h: Camera(0.8 * w, 0.8 * w, w / 2, h / 2, w, h, np.eye(4)),
+    "rotated": lambda w, h: rotated_camera(w, h, 3),
+}
+
+
+# ------------------------------------------------------------------------------ forward
+@pytest.mark.parametrize(
+    "n,width,height,cam_kind",
+    [
+        (1, 32, 32, "identity"),
+        (17, 48, 40, "rotated"),
+        (200, 64, 64, "identity"),
+        (500, 96, 96, "rotated"),
+        (120, 37, 53, "identity"),  # not a multiple of the tile size
+    ],
+)
+def test_matches_dense_reference(n, width, height, cam_kind):
+    rng = np.random.default_rng(n + width)
+    g = random_scene(rng, n)
+    cam = CAMERAS[cam_kind](width, height)
+    out = render(g, cam, tile_capacity=10_000)
+    ref = dense_numpy(g, cam)
+    assert out.rgb.shape == (height, width, 3)
+    assert int(out.overflow) == 0
+    np.testing.assert_allclose(out.rgb, ref[..., :3], atol=1e-5)
+    np.testing.assert_allclose(out.depth, ref[..., 3], atol=1e-5)
+    np.testing.assert_allclose(out.silhouette, ref[..., 4], atol=1e-5)
+    assert float(out.silhouette.max()) > 0.01  # the scene is visible
+
+
+def test_default_is_complete_on_dense_far_surface():
+    """A dense surface seen from far puts thousands of Gaussians in a tile: still complete."""
+    rng = np.random.default_rng(0)
+    n = 6000
+    xy = rng.uniform(-0.5, 0.5, (n, 2))
+    means = np.c_[xy, 8.0 + 0.02 * rng.normal(size=n)]
+    g = Gaussians(
+        jnp.asarray(means),
+        jnp.full(n, np.log(0.01)),
+        jnp.asarray(rng.normal(-1.0, 1.0, n)),
+        jnp.asarray(rng.uniform(0, 1, (n, 3))),
+    )
+    cam = Camera(40.0, 40.0, 16.0, 16.0, 32, 32, np.eye(4))
+    counts = true_tile_counts(g, cam)
+    assert counts.max() > 1000
+    out = render(g, cam)
+    ref = dense_numpy(g, cam)
+    assert int(out.overflow) == 0
+    np.testing.assert_allclose(out.rgb, ref[..., :3], atol=1e-5)
+    np.testing.assert_allclose(out.depth, ref[..., 3], atol=1e-5)
+
+
+@pytest.mark.parametrize("cap", [1, 4, 16])
+def test_overflow_counts_truncated_tiles(cap):
+    rng = np.random.default_rng(cap)
+    g = random_scene(rng, 150, sigma=(0.03, 0.1))
+    cam = CAMERAS["identity"](64, 64)
+    counts = true_tile_counts(g, cam)
+    out = render(g, cam, tile_capacity=cap)
+    assert int(out.overflow) == int(np.sum(counts > cap))
+    assert int(render(g, cam).overflow) == 0
+
+
+def test_tile_lists_match_brute_force():
+    rng = np.random.default_rng(5)
+    g = random_scene(rng, 300)
+    cam = CAMERAS["rotated"](64, 48)
+    proj = project(g, cam)
+    bins = bin_tiles(proj, cam.width, cam.height, pair_capacity(g, cam))
+    np.testing.assert_array_equal(bins.count, true_tile_counts(g, cam))
+    np.testing.assert_array_equal(bins.true_count, bins.count)
+    # every list is sorted front to back
+    depth = np.asarray(proj.depth)
+    for t in range(bins.start.shape[0]):
+        ids = np.asarray(bins.gaussian[int(bins.start[t]) : int(bins.start[t] + bins.count[t])])
+        assert np.all(np.diff(depth[ids]) >= 0)
+
+
+def test_small_pair_capacity_is_reported_as_overflow():
+    rng = np.random.default_rng(2)
+    g = random_scene(rng, 200)
+    cam = CAMERAS["identity"](64, 64)
+    full = pair_capacity(g, cam)
+    out = render(g, cam, pair_capacity=full // 8)
+    assert int(out.overflow) > 0
+
+
+@pytest.mark.parametrize("n", [1, 7, 70_000])
+def test_depth_order_is_a_stable_argsort(n):
+    rng = np.random.default_rng(n)
+    d = rng.uniform(0.5, 5.0, n).astype(np.float32)
+    d[::3] = d[0]  # ties, broken by index
+    valid = rng.uniform(size=n) > 0.2
+    order = np.asarray(depth_order(jnp.asarray(d), jnp.asarray(valid)))
+    ref = np.argsort(np.where(valid, d, np.inf), kind="stable")
+    assert sorted(order.tolist()) == list(range(n))
+    k = int(valid.sum())
+    assert valid[order[:k]].all()
+    if n <= 65536:
+        np.testing.assert_array_equal(order, ref)
+    else:  # truncated keys: monotone to the documented relative precision
+        dd = d[order[:k]].astype(np.float64)
+        assert np.min(np.diff(dd) / dd[:-1]) > -4e-6
+
+
+# ------------------------------------------------------------------------------ edge cases
+def test_empty_and_inactive_scenes_render_zeros():
+    cam = CAMERAS["identity"](32, 32)
+    empty = Gaussians.empty(16, dtype=jnp.float64)
+    out = render(empty, cam)
+    for x in (out.rgb, out.depth, out.silhouette):
+        assert float(jnp.abs(x).max()) == 0.0
+    g = random_scene(np.random.default_rng(0), 20)
+    g = g.prune(jnp.zeros(20, bool))
+    assert float(jnp.abs(render(g, cam).rgb).max()) == 0.0
+
+
+def test_behind_and_offscreen_contribute_nothing():
+    rng = np.random.default_rng(1)
+    g = random_scene(rng, 30)
+    cam = CAMERAS["identity"](32, 32)
+    base = render(g, cam)
+    extra = Gaussians(
+        jnp.array([[0.0, 0.0, -2.0], [0.0, 0.0, 0.005], [50.0, 0.0, 2.0], [0.0, -60.0, 3.0]]),
+        jnp.log(jnp.array([0.3, 0.3, 0.1, 0.1])),
+        jnp.full(4, 3.0),
+        jnp.ones((4, 3)),
+    )
+    both = g.append(extra, min_capacity=1)
+    out = render(both, cam)
+    np.testing.assert_allclose(out.rgb, base.rgb, atol=1e-12)
+    np.testing.assert_allclose(out.depth, base.depth, atol=1e-12)
+
+
+def test_inactive_slots_are_ignored():
+    rng = np.random.default_rng(4)
+    g = random_scene(rng, 40)
+    keep = jnp.arange(40) % 3 != 0
+    pruned = g.prune(keep)
+    sub = Gaussians(g.means[keep], g.log_scales[keep], g.logit_opacities[keep], g.rgb[keep])
+    cam = CAMERAS["rotated"](32, 32)
+    np.testing.assert_allclose(render(pruned, cam).rgb, render(sub, cam).rgb, atol=1e-12)
+
+
+def test_vmap_over_cameras_equals_loop():
+    rng = np.random.default_rng(3)
+    g = random_scene(rng, 60)
+    cams = [rotated_camera(32, 32, s) for s in range(3)]
+    stacked = stack_cameras(cams)
+    cap = pair_capacity(g, stacked)
+    batched = jax.vmap(lambda c: render(g, c, pair_capacity=cap))(stacked)
+    assert batched.rgb.shape == (3, 32, 32, 3) and batched.overflow.shape == (3,)
+    direct = render(g, stacked)
+    for i, c in enumerate(cams):
+        one = render(g, c)
+        np.testing.assert_allclose(batched.rgb[i], one.rgb, atol=1e-12)
+        np.testing.assert_allclose(direct.depth[i], one.depth, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_dtype_is_kept_and_output_is_a_pytree(dtype):
+    g = random_scene(np.random.default_rng(0), 20, dtype=dtype)
+    cam = CAMERAS["identity"](32, 32)
+    out = jax.jit(lambda g: render(g, cam, pair_capacity=4096))(g)
+    assert isinstance(out, RenderOutput)
+    assert out.rgb.dtype == dtype and out.depth.dtype == dtype and out.silhouette.dtype == dtype
+    assert out.overflow.dtype == jnp.int32
+    ref = dense_numpy(g, cam)
+    np.testing.assert_allclose(out.rgb, ref[..., :3], atol=1e-5 if dtype == jnp.float32 else 1e-10)
+
+
+def test_render_features_composites_extra_channels():
+    rng = np.random.default_rng(7)
+    g = random_scene(rng, 50)
+    cam = CAMERAS["identity"](32, 32)
+    out, extra = render_features(g, cam, jnp.concatenate([g.rgb[:, :1], jnp.ones((50, 1))], 1))
+    np.testing.assert_allclose(extra[..., 0], out.rgb[..., 0], atol=1e-12)
+    np.testing.assert_allclose(extra[..., 1], out.silhouette, atol=1e-12)
+
+
+def test_bad_arguments():
+    g = random_scene(np.random.default_rng(0), 5)
+    cam = CAMERAS["identity"](32, 32)
+    with pytest.raises(ValueError, match="tile_capacity"):
+        render(g, cam, tile_capacity=0)
+    with pytest.raises(TypeError, match="Camera"):
+        render(g, "camera")
+    with pytest.raises(ValueError, match="features"):
+        render_features(g, cam, jnp.ones((4, 2)))
+
+
+# ------------------------------------------------------------------------------ gradients
+def _loss(out: RenderOutput, wr, wd, ws):
+    return jnp.sum(wr * out.rgb) + jnp.sum(wd * out.depth) + jnp.sum(ws * out.silhouette**2)
+
+
+def test_vjp_matches_autodiff_of_dense_reference():
+    """Custom VJP (reverse traversal) against autodiff through the dense reference."""
+    rng = np.random.default_rng(11)
+    g = random_scene(rng, 40, sigma=(0.05, 0.3))
+    cam = CAMERAS["rotated"](32, 32)
+    wr = jnp.asarray(rng.normal(size=(32, 32, 3)))
+    wd = jnp.asarray(rng.normal(size=(32, 32)))
+    ws = jnp.asarray(rng.normal(size=(32, 32)))
+    got = jax.grad(lambda g: _loss(render(g, cam), wr, wd, ws))(g)
+
+    order = _visible_order(g, cam)
+
+    def dense_loss(g):
+        out = dense_jax(g, cam, order)
+        return _loss(RenderOutput(out[..., :3], out[..., 3], out[..., 4], jnp.int32(0)), wr, wd, ws)
+
+    ref = jax.jit(jax.grad(dense_loss))(g)
+    for name in ("means", "log_scales", "logit_opacities", "rgb"):
+        a, b = np.asarray(getattr(got, name)), np.asarray(getattr(ref, name))
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max(), err_msg=name)
+
+
+def _smooth_scene():
+    """Few wide, semi-transparent Gaussians: no cut-off or clamp is crossed near the point."""
+    means = np.array([[0.1, -0.05, 2.0], [-0.2, 0.1, 2.5], [0.05, 0.2, 3.0], [0.0, 0.0, 3.5]])
+    return Gaussians(
+        jnp.asarray(means),
+        jnp.log(jnp.array([1.0, 1.1, 1.5, 1.6])),
+        jnp.array([-0.4, 0.2, -0.1, 0.3]),
+        jnp.array([[0.9, 0.1, 0.2], [0.2, 0.8, 0.3], [0.1, 0.3, 0.9], [0.5, 0.5, 0.5]]),
+    )
+
+
+@pytest.mark.parametrize("output", ["rgb", "depth", "silhouette"])
+def test_gradient_matches_finite_differences(output):
+    g = _smooth_scene()
+    cam = Camera(16.0, 16.0, 12.0, 12.0, 24, 24, np.eye(4))
+    rng = np.random.default_rng(0)
+    weights = jnp.asarray(rng.normal(size=(24, 24, 3) if output == "rgb" else (24, 24)))
+
+    def loss(g):
+        return jnp.sum(weights * getattr(render(g, cam, pair_capacity=8192), output))
+
+    # Every pixel gets every Gaussian above the 1/255 cut-off and below the 0.99 clamp.
+    p = project(g, cam)
+    uu, vv = np.meshgrid(np.arange(24) + 0.5, np.arange(24) + 0.5)
+    d2 = (uu[..., None] - np.asarray(p.uv[:, 0])) ** 2 + (vv[..., None] - np.asarray(p.uv[:, 1])) ** 2
+    alpha = np.asarray(p.opacity) * np.exp(-d2 / (2 * np.asarray(p.radius) ** 2))
+    assert alpha.min() > 2 * ALPHA_MIN and alpha.max() < 0.9
+    grads = jax.grad(loss)(g)
+    h = 1e-6
+    for field in ("means", "log_scales", "logit_opacities", "rgb"):
+        grad, x = getattr(grads, field), getattr(g, field)
+        for idx in np.ndindex(*x.shape):
+            plus = eqx.tree_at(lambda q: getattr(q, field), g, x.at[idx].add(h))
+            minus = eqx.tree_at(lambda q: getattr(q, field), g, x.at[idx].add(-h))
+            fd = (loss(plus) - loss(minus)) / (2 * h)
+            scale = max(abs(float(fd)), 1e-3 * float(jnp.abs(grad).max()))
+            assert abs(float(grad[idx]) - float(fd)) <= 1e-4 * scale, (field, output, idx, grad[idx], fd)
+
+
+def test_gradient_ignores_inactive_and_keeps_mask():
+    g = random_scene(np.random.default_rng(9), 30).prune(jnp.arange(30) >= 5)
+    cam = CAMERAS["identity"](32, 32)
+    grad = jax.grad(lambda g: jnp.sum(render(g, cam).rgb))(g)
+    assert float(jnp.abs(grad.means[:5]).max()) == 0.0
+    assert float(jnp.abs(grad.active).max()) == 0.0
