@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from . import risk as _risk
-from .risk import _arr, _float_dtype, _no_nan, _points, _sigma, path_risk
+from .risk import _arr, _float_dtype, _no_nan, _sigma, path_risk
 
 __all__ = ["w2_normal", "closest_distance", "path_w2"]
 

@@ -245,17 +245,16 @@ def _eig_extremes(c6, xp=jnp) -> tuple:
     return xp.where(diag, dmax, big), xp.where(diag, dmin, small)
 
 
-def _asym_bad(xp, c):
-    u = 100 * np.finfo(c.dtype).eps if xp.issubdtype(c.dtype, xp.floating) else 0.0
-    scale = xp.max(xp.abs(c), axis=(1, 2))
-    return xp.max(xp.abs(c - xp.swapaxes(c, 1, 2)), axis=(1, 2)) > u * scale
-
-
-def _psd_bad(xp, c):
-    c = c.astype(xp.result_type(c.dtype, xp.float32))
-    lmax, lmin = _eig_extremes(_sym6(c, xp), xp)
-    tol = 100 * np.finfo(c.dtype).eps * xp.abs(lmax) + np.finfo(c.dtype).tiny
-    return lmin < -tol
+@jax.jit
+def _cov_summary(c):
+    """Symmetrized entries, lambda_max, and whether any matrix is asymmetric / not PSD."""
+    u = 100 * jnp.finfo(c.dtype).eps
+    scale = jnp.max(jnp.abs(c), axis=(1, 2))
+    asym = jnp.any(jnp.max(jnp.abs(c - jnp.swapaxes(c, 1, 2)), axis=(1, 2)) > u * scale)
+    c6 = _sym6(c)
+    lmax, lmin = _eig_extremes(c6)
+    not_psd = jnp.any(lmin < -(u * jnp.abs(lmax) + jnp.finfo(c.dtype).tiny))
+    return c6, jnp.maximum(lmax, 0), asym, not_psd
 
 
 def _gaussian_params(fn: str, name: str, x, dtype, n: int):
@@ -269,11 +268,14 @@ def _gaussian_params(fn: str, name: str, x, dtype, n: int):
     if x.ndim != 3 or x.shape != (n, 3, 3):
         raise ValueError(shape_msg)
     x = _finite(fn, name, x)
-    x = _check(fn, name, x, _asym_bad, "must be symmetric")
-    x = _check(fn, name, x, _psd_bad, "must be positive semi-definite")
-    c6 = _sym6(_arr(x, dtype))
-    lmax, _ = _eig_extremes(c6)
-    return True, (*c6, jnp.maximum(lmax, 0))
+    c6, lmax, asym, not_psd = _cov_summary(_arr(x, dtype))
+    for bad, problem in ((asym, "must be symmetric"), (not_psd, "must be positive semi-definite")):
+        msg = f"{fn}: {name} {problem}"
+        if _is_tracer(bad):
+            lmax = eqx.error_if(lmax, bad, msg)
+        elif bool(bad):
+            raise ValueError(msg)
+    return True, (*c6, lmax)
 
 
 # --------------------------------------------------------------------------- pair statistics
