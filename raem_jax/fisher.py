@@ -1,0 +1,460 @@
+"""Fisher information of a Gaussian map per view and expected information gain (SPEC 8, FisherRF).
+
+For a view x with rendered color ``f(x; w)`` (and depth ``D(x; w)``), the per-view Fisher diagonal is
+
+    H(x)_j = sum_pixels sum_{c in rgb} (d f_c / d w_j)^2  +  depth_weight * sum_pixels (d D / d w_j)^2,
+
+the exact diagonal of ``J^T J`` (unit measurement covariance), each channel squared on its own, for
+every Gaussian parameter ``w_j`` (``means``, ``log_scales``, ``logit_opacities``, ``rgb``).
+``EIG(x) = sum_j H(x)_j / (H_train_j + lambda)`` with ``H_train`` the sum over the captured views.
+
+**lambda convention.** The paper's negative log-likelihood ``(y - f)^T (y - f)`` has no 1/2, so its
+Hessian is ``2 J^T J``; here ``H = J^T J`` and ``lambda = 0.1`` is relative to ``J^T J`` (the paper's
+``lambda = 0.1`` on ``2 J^T J`` would be 0.05 here). Scores differ from code that uses ``2 J^T J``
+by that factor and that lambda; rankings differ only through lambda.
+
+**How it is computed (never a dense Jacobian).** Inside a pixel, every output derivative with
+respect to Gaussian i goes through the slot's eight image-space values
+``theta = (u, v, r, o, c_r, c_g, c_b, z)``: for color channel c the gradient is
+``g_c = (dout_c/dalpha * dalpha/d(u, v, r, o), w e_c, 0)`` and for depth
+``g_D = (dD/dalpha * dalpha/d(u, v, r, o), 0, w)``, with ``w = alpha T`` the compositing weight.
+The reverse traversal of the renderer (:func:`raem_jax.render.reverse_traversal`) visits every
+(tile, slot) pair once and reduces the pixel sums of the 8 x 8 second moment
+``M_i = sum_p (sum_c g_c g_c^T + depth_weight g_D g_D^T)`` to 27 distinct numbers per slot
+(the 4 x 4 geometric block, the geometry-color and geometry-depth cross terms and ``sum_p w^2``),
+scattered into the slot's Gaussian. Then ``H_i = diag(J_i^T M_i J_i)`` with ``J_i = d theta /
+d (mean, log_scale, logit, rgb)`` (8 x 8, :func:`jax.jacfwd` of the per-Gaussian projection). Only
+active Gaussians in front of the camera reach a tile list; every other one gets 0.
+
+**Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
+split it into chunks of ``chunk`` views (the last chunk padded by repeating its last view, whose
+results are dropped) and run one jit-compiled, vmapped function per chunk: one compilation per
+chunk size and pair capacity, whatever the number of views. The pair capacity (static size of the
+tile lists) is computed once for all the views. ``scale < 1`` scores every candidate at a lower
+resolution (:meth:`Camera.scaled`); the diagonal is a pixel sum, so only the ranking matters there
+(``docs/fisher.md`` reports the rank correlation it keeps).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from .render import (
+    SlotContext,
+    TileBins,
+    bin_tiles,
+    forward_traversal,
+    pair_capacity as _pair_capacity,
+    project,
+    render_features,
+    reverse_traversal,
+)
+from .camera import Camera, stack_cameras
+from .gaussians import Gaussians
+
+__all__ = [
+    "N_PARAMS",
+    "accumulate",
+    "eig_scores",
+    "eig_per_gaussian",
+    "pack_parameters",
+    "uncertainty_image",
+    "unpack_parameters",
+    "view_fisher_diagonal",
+]
+
+#: Parameters per Gaussian, in packed order: mean x, y, z, log scale, opacity logit, r, g, b.
+N_PARAMS = 8
+#: Distinct per-slot second-moment sums (see :func:`_moment_layout`).
+_N_MOMENTS = 27
+#: Default number of views per compiled, vmapped chunk.
+DEFAULT_CHUNK = 4
+
+
+# ---------------------------------------------------------------------------------- packing
+def pack_parameters(tree: Gaussians) -> Float[Array, "n 8"]:
+    """Per-Gaussian parameter values as (N, 8): means, log scale, opacity logit, rgb."""
+    return jnp.concatenate(
+        [tree.means, tree.log_scales[:, None], tree.logit_opacities[:, None], tree.rgb], axis=-1
+    )
+
+
+def unpack_parameters(values: Float[Array, "n 8"], like: Gaussians) -> Gaussians:
+    """A ``like``-shaped :class:`Gaussians` holding packed (N, 8) values; ``active`` passed through.
+
+    The anisotropic fields (``log_scales_xyz``, ``quats``), which the isotropic renderer does not
+    read, hold zeros.
+    """
+    zeros = lambda x: None if x is None else jnp.zeros_like(x)  # noqa: E731
+    return Gaussians(
+        values[:, :3],
+        values[:, 3],
+        values[:, 4],
+        values[:, 5:8],
+        like.active,
+        zeros(like.log_scales_xyz),
+        zeros(like.quats),
+    )
+
+
+# ---------------------------------------------------------------------------------- per-slot moments
+def _moment_layout(depth_weight):
+    """Index (8, 8) into the 27 moments plus a zero column (index 27), and the scale per entry.
+
+    Moments: 0-9 the upper triangle of ``sum A2 dA_i dA_j`` (i <= j, row-major); 10 + 4c + i the
+    cross term ``sum a_c w dA_i`` of color c; 22 + i ``depth_weight * sum a_D w dA_i``; 26 ``sum w^2``.
+    """
+    idx = np.full((N_PARAMS, N_PARAMS), _N_MOMENTS, np.int32)
+    k = 0
+    for i in range(4):
+        for j in range(i, 4):
+            idx[i, j] = idx[j, i] = k
+            k += 1
+    for c in range(3):
+        for i in range(4):
+            idx[i, 4 + c] = idx[4 + c, i] = 10 + 4 * c + i
+        idx[4 + c, 4 + c] = 26
+    for i in range(4):
+        idx[i, 7] = idx[7, i] = 22 + i
+    idx[7, 7] = 26
+    scale = jnp.ones((N_PARAMS, N_PARAMS)).at[7, 7].set(depth_weight)
+    return idx, scale
+
+
+def _tile_layout(bins: TileBins) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel column and row (t, tile^2) of every tile pixel: tiles row-major, pixels row-major inside."""
+    tile = bins.tile
+    iy, ix = np.divmod(np.arange(tile * tile), tile)
+    ty, tx = np.divmod(np.arange(bins.tiles_x * bins.tiles_y), bins.tiles_x)
+    return tx[:, None] * tile + ix[None, :], ty[:, None] * tile + iy[None, :]
+
+
+def inside_image(bins: TileBins, width: int, height: int) -> np.ndarray | None:
+    """(t, tile^2) 0/1 mask of the tile pixels inside the image, or None when the tiles cover it exactly."""
+    if bins.tiles_x * bins.tile == width and bins.tiles_y * bins.tile == height:
+        return None
+    px, py = _tile_layout(bins)
+    return ((px < width) & (py < height)).astype(np.float64)
+
+
+def tiles_to_image(x: Float[Array, "t p"], bins: TileBins, width: int, height: int) -> Float[Array, "h w"]:
+    """A tile-major pixel array (t, tile^2) as an (h, w) image."""
+    px, py = _tile_layout(bins)
+    keep = (px < width) & (py < height)
+    image = jnp.zeros((height, width), x.dtype)
+    return image.at[py[keep], px[keep]].set(x[keep])
+
+
+def _moment_slot_fn(n_feat: int, depth_weight, inside):
+    """The reverse-traversal reduction: 27 pixel sums of second moments per slot.
+
+    ``d alpha / d (u, v, r, o) = G (o dx / r^2, o dy / r^2, o d^2 / r^3, 1)`` with ``G`` the unclamped
+    Gaussian falloff (0 where alpha is clamped or not composited), so the pixel sums are taken over
+    the basis ``(dx, dy, d^2, 1)`` and the per-slot constants applied after the reduction.
+    ``d out_k / d alpha`` needs no masking: it only enters multiplied by ``G`` or ``w``, both 0
+    where the slot is not composited.
+    """
+
+    def slot_fn(ctx: SlotContext, after):
+        s = ctx.slot
+        vals = s.features  # (F, t): r, g, b[, z]
+        inv_om = 1.0 / ctx.one_minus
+        a = [vals[k][:, None] * ctx.trans - after[k] * inv_om for k in range(n_feat)]  # d out_k / d alpha
+        w = ctx.weight
+        g = ctx.dalpha_dtheta[3]
+        if inside is not None:
+            m = jnp.asarray(inside, w.dtype)
+            g, w = g * m, w * m
+        dx, dy = s.dx, s.dy
+        d2 = dx * dx + dy * dy
+        a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+        if n_feat == 4:
+            a2 = a2 + depth_weight * (a[3] * a[3])
+        e = a2 * g * g
+        ex, ey, ed = e * dx, e * dy, e * d2
+        geo = [ex * dx, ex * dy, ex * d2, ex, ey * dy, ey * d2, ey, ed * d2, ed, e]
+        geo = [jnp.sum(x, 1) for x in geo]  # upper triangle over the basis (dx, dy, d2, 1)
+        wg = w * g
+        cross = []
+        for k in range(n_feat):
+            q = a[k] * wg
+            if k == 3:
+                q = depth_weight * q
+            cross.append([jnp.sum(q * dx, 1), jnp.sum(q * dy, 1), jnp.sum(q * d2, 1), jnp.sum(q, 1)])
+        o, r = s.opacity, s.radius
+        k_uv = o / (r * r)
+        kk = (k_uv, k_uv, k_uv / r, jnp.ones_like(o))
+        rows, t = [], 0
+        for i in range(4):
+            for j in range(i, 4):
+                rows.append(geo[t] * (kk[i] * kk[j]))
+                t += 1
+        for k in range(n_feat):
+            rows += [cross[k][i] * kk[i] for i in range(4)]
+        if n_feat == 3:
+            rows += [jnp.zeros_like(o)] * 4
+        rows.append(jnp.sum(w * w, 1))
+        after = tuple(after[k] + ctx.weight * vals[k][:, None] for k in range(n_feat))
+        return jnp.stack(rows, -1), after
+
+    return slot_fn
+
+
+def _theta(p, rot, trans, fx, fy, cx, cy):
+    """Image-space values (u, v, r, o, c_r, c_g, c_b, z) of one Gaussian from its 8 parameters."""
+    pc = rot @ p[:3] + trans
+    z = pc[2]
+    u = fx * pc[0] / z + cx
+    v = fy * pc[1] / z + cy
+    r = 0.5 * (fx + fy) * jnp.exp(p[3]) / z
+    o = jax.nn.sigmoid(p[4])
+    return jnp.stack([u, v, r, o, p[5], p[6], p[7], z])
+
+
+def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool):
+    """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched)."""
+    dtype = gaussians.dtype
+    proj = project(gaussians, camera)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap)
+    feats = [gaussians.rgb] + ([proj.depth[:, None]] if with_depth else [])
+    feats = jnp.concatenate(feats, -1)
+    n_feat = feats.shape[1]
+    _, trav, _ = forward_traversal(proj, feats, bins)
+    inside = inside_image(bins, camera.width, camera.height)
+    dw = jnp.asarray(depth_weight, dtype)
+    after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
+    rows = reverse_traversal(
+        proj, feats, bins, trav, _moment_slot_fn(n_feat, dw, inside), after0, _N_MOMENTS
+    )
+    idx, scale = _moment_layout(dw)
+    rows = jnp.concatenate([rows, jnp.zeros_like(rows[:, :1])], -1)
+    moments = rows[:, idx] * scale.astype(dtype)  # (N, 8, 8)
+
+    cam_args = tuple(x.astype(dtype) for x in (camera.rotation, camera.translation, camera.fx, camera.fy, camera.cx, camera.cy))
+    params = pack_parameters(gaussians)
+    jac = jax.vmap(jax.jacfwd(_theta), in_axes=(0,) + (None,) * 6)(params, *cam_args)  # (N, theta, param)
+    jac = jnp.where(proj.valid[:, None, None], jac, 0.0)
+    h = jnp.einsum("nij,nik,nkj->nj", jac, moments, jac)
+    return jnp.where(proj.valid[:, None], h, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
+def _view_hessian_jit(gaussians, camera, depth_weight, pair_cap, with_depth):
+    return _view_hessian(gaussians, camera, depth_weight, pair_cap, with_depth)
+
+
+@functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
+def _chunk_hessian(gaussians, cameras, depth_weight, pair_cap, with_depth):
+    """Packed diagonals (c, N, 8) of a fixed-size chunk of stacked views (vmapped)."""
+    return jax.vmap(lambda c: _view_hessian(gaussians, c, depth_weight, pair_cap, with_depth))(cameras)
+
+
+@jax.jit
+def _contract(h, inv):
+    return jnp.einsum("cnj,nj->c", h, inv)
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _check_gaussians(fn: str, gaussians):
+    if not isinstance(gaussians, Gaussians):
+        raise TypeError(f"{fn}: expected Gaussians, got {type(gaussians).__name__}")
+
+
+def _check_depth_weight(fn: str, depth_weight) -> float:
+    if isinstance(depth_weight, jax.core.Tracer):
+        raise ValueError(f"{fn}: depth_weight must be a concrete number (it selects the compiled variant)")
+    dw = float(depth_weight)
+    if not (math.isfinite(dw) and dw >= 0):
+        raise ValueError(f"{fn}: depth_weight must be non-negative and finite, got {depth_weight!r}")
+    return dw
+
+
+def _check_lam(fn: str, lam) -> None:
+    if not isinstance(lam, jax.core.Tracer) and not (float(lam) > 0 and math.isfinite(float(lam))):
+        raise ValueError(f"{fn}: lam must be positive and finite, got {lam!r}")
+
+
+def canonical_camera(camera: Camera, dtype) -> Camera:
+    """The camera with every leaf a strongly typed ``dtype`` array (one compilation for all cameras)."""
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), camera)
+
+
+def as_stacked(fn: str, cameras: Camera | Sequence[Camera], dtype=None) -> Camera:
+    """A stacked Camera (leading axis C) from a list, a stacked Camera or a single Camera."""
+    if isinstance(cameras, Camera):
+        if len(cameras.batch_shape) > 1:
+            raise ValueError(f"{fn}: cameras must be stacked along one axis, got batch shape {cameras.batch_shape}")
+        cams = cameras if cameras.batch_shape else jax.tree.map(lambda x: x[None], cameras)
+    else:
+        cameras = list(cameras)
+        if not cameras or not all(isinstance(c, Camera) for c in cameras):
+            raise ValueError(f"{fn}: cameras must be a non-empty list of Camera or a stacked Camera")
+        cams = stack_cameras(cameras)
+    return cams if dtype is None else canonical_camera(cams, dtype)
+
+
+def _resolve_pair_capacity(fn: str, gaussians, cameras, pair_capacity) -> int:
+    if pair_capacity is not None:
+        if not isinstance(pair_capacity, (int, np.integer)) or pair_capacity < 1:
+            raise ValueError(f"{fn}: pair_capacity must be a positive integer, got {pair_capacity!r}")
+        return int(pair_capacity)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((gaussians, cameras))):
+        raise ValueError(f"{fn}: inside jit, pass pair_capacity=render.pair_capacity(gaussians, cameras) (computed eagerly)")
+    return _pair_capacity(gaussians, cameras)
+
+
+def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args) -> list:
+    """``fn(cameras_chunk, weights, *args)`` for fixed-size chunks of a stacked Camera.
+
+    The last chunk is padded by repeating the last view; ``weights`` (chunk,) is 1 for real views and
+    0 for padding. Every call has the same shapes, so ``fn`` compiles once per chunk size.
+    """
+    if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    n = cameras.batch_shape[0]
+    chunk = int(chunk)
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    if pad:
+        cameras = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), cameras)
+    weights = jnp.concatenate([jnp.ones(n), jnp.zeros(pad)])
+    outs = []
+    for k in range(n_chunks):
+        sl = slice(k * chunk, (k + 1) * chunk)
+        outs.append(fn(jax.tree.map(lambda x: x[sl], cameras), weights[sl], *args))
+    return outs
+
+
+def _inverse_weights(gaussians: Gaussians, h_train: Gaussians, lam, mask) -> Float[Array, "n 8"]:
+    """``1 / (H_train_j + lambda)`` per packed parameter, zero for inactive or unmasked Gaussians."""
+    if not isinstance(h_train, Gaussians) or h_train.means.shape != gaussians.means.shape:
+        raise ValueError(f"eig: h_train must be a Gaussians-shaped pytree of capacity {gaussians.capacity}")
+    keep = gaussians.mask
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != (gaussians.capacity,):
+            raise ValueError(f"eig: mask must have shape ({gaussians.capacity},), got {mask.shape}")
+        keep = keep * mask.astype(gaussians.dtype)
+    inv = 1.0 / (pack_parameters(h_train).astype(gaussians.dtype) + lam)
+    return inv * keep[:, None]
+
+
+# ---------------------------------------------------------------------------------- public API
+def view_fisher_diagonal(
+    gaussians: Gaussians,
+    camera: Camera,
+    *,
+    depth_weight: float = 0.0,
+    pair_capacity: int | None = None,
+) -> Gaussians:
+    """Per-view Fisher diagonal ``H(x)_j = sum_pixels sum_c (d f_c / d w_j)^2 (+ depth term)`` (SPEC 8).
+
+    Returns a ``gaussians``-shaped pytree (``active`` passed through; inactive slots 0). One
+    unbatched camera; use :func:`accumulate` or :func:`eig_scores` for many.
+    """
+    fn = "view_fisher_diagonal"
+    _check_gaussians(fn, gaussians)
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise ValueError(f"{fn}: expected one unbatched Camera (use accumulate / eig_scores for batches)")
+    dw = _check_depth_weight(fn, depth_weight)
+    camera = canonical_camera(camera, gaussians.dtype)
+    cap = _resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
+    h = _view_hessian_jit(gaussians, camera, dw, cap, dw > 0)
+    return unpack_parameters(h, gaussians)
+
+
+def accumulate(
+    gaussians: Gaussians,
+    cameras: Camera | Sequence[Camera],
+    *,
+    depth_weight: float = 0.0,
+    chunk: int = DEFAULT_CHUNK,
+    pair_capacity: int | None = None,
+) -> Gaussians:
+    """``H_train = sum over the captured views of H(x)``, a ``gaussians``-shaped pytree."""
+    fn = "accumulate"
+    _check_gaussians(fn, gaussians)
+    cams = as_stacked(fn, cameras, gaussians.dtype)
+    dw = _check_depth_weight(fn, depth_weight)
+    cap = _resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+    parts = map_chunks(
+        lambda c, wt: jnp.einsum("c,cnj->nj", wt.astype(gaussians.dtype), _chunk_hessian(gaussians, c, dw, cap, dw > 0)),
+        cams,
+        chunk,
+    )
+    return unpack_parameters(functools.reduce(jnp.add, parts), gaussians)
+
+
+def eig_scores(
+    gaussians: Gaussians,
+    cameras: Camera | Sequence[Camera],
+    h_train: Gaussians,
+    *,
+    lam: float = 0.1,
+    mask: Bool[Array, " n"] | None = None,
+    depth_weight: float = 0.0,
+    scale: float = 1.0,
+    chunk: int = DEFAULT_CHUNK,
+    pair_capacity: int | None = None,
+) -> Float[Array, " c"]:
+    """Expected information gain ``EIG(x) = sum_j H(x)_j / (H_train_j + lambda)`` per candidate.
+
+    ``mask`` (bool (N,)) restricts the sum to the parameters of those Gaussians (RaEM's M(p)).
+    ``scale < 1`` scores at that fraction of the capture resolution. lambda is relative to
+    ``J^T J`` (module docstring).
+    """
+    fn = "eig_scores"
+    _check_gaussians(fn, gaussians)
+    _check_lam(fn, lam)
+    cams = as_stacked(fn, cameras)
+    if scale != 1.0:
+        cams = cams.scaled(scale)
+    cams = canonical_camera(cams, gaussians.dtype)
+    dw = _check_depth_weight(fn, depth_weight)
+    cap = _resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+    inv = _inverse_weights(gaussians, h_train, lam, mask)
+    parts = map_chunks(lambda c, _: _contract(_chunk_hessian(gaussians, c, dw, cap, dw > 0), inv), cams, chunk)
+    return jnp.concatenate(parts)[: cams.batch_shape[0]]
+
+
+def eig_per_gaussian(
+    gaussians: Gaussians,
+    camera: Camera,
+    h_train: Gaussians,
+    *,
+    lam: float = 0.1,
+    depth_weight: float = 0.0,
+    pair_capacity: int | None = None,
+) -> Float[Array, " n"]:
+    """Each Gaussian's share ``sum_{j of i} H(x)_j / (H_train_j + lambda)`` of one view's EIG."""
+    h = view_fisher_diagonal(gaussians, camera, depth_weight=depth_weight, pair_capacity=pair_capacity)
+    inv = _inverse_weights(gaussians, h_train, lam, None)
+    return jnp.sum(pack_parameters(h) * inv, -1)
+
+
+def uncertainty_image(
+    gaussians: Gaussians,
+    camera: Camera,
+    h_train: Gaussians,
+    *,
+    lam: float = 0.1,
+    pair_capacity: int | None = None,
+) -> Float[Array, "h w"]:
+    """Per-pixel uncertainty: ``u_i = mean_j 1 / (H_train_j + lambda)`` over i's 8 parameters, composited.
+
+    The image is ``sum_i w_i u_i`` (not normalized by the silhouette), as a color is rendered.
+    """
+    fn = "uncertainty_image"
+    _check_gaussians(fn, gaussians)
+    _check_lam(fn, lam)
+    inv = _inverse_weights(gaussians, h_train, lam, None)
+    u = jnp.mean(inv, -1)
+    _, image = render_features(gaussians, camera, u[:, None], pair_capacity=pair_capacity)
+    return image[..., 0]

@@ -1,0 +1,233 @@
+"""Fisher diagonals and EIG against independent references (SPEC 8).
+
+The brute force is ``jax.jacrev`` of a dense float64 reference renderer written here (every pixel
+against every Gaussian, depth-sorted, SPEC 4's constants), never of ``render`` (whose custom VJP
+shares the code under test).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from raem_jax import fisher
+from raem_jax.camera import Camera, look_at, stack_cameras
+from raem_jax.gaussians import Gaussians
+from raem_jax.render import render, render_features
+
+
+# ---------------------------------------------------------------------------------- dense reference
+def _dense_weights(params, cam: Camera):
+    """Per-pixel compositing weights (H*W, N) and depths (N,) of a dense front-to-back composite."""
+    means, log_scales, logits = params["means"], params["log_scales"], params["logit_opacities"]
+    rot, trans = cam.w2c[:3, :3], cam.w2c[:3, 3]
+    pc = means @ rot.T + trans
+    z = pc[:, 2]
+    valid = (z > cam.near) & (z < cam.far)
+    zs = jnp.where(valid, z, 1.0)
+    u = cam.fx * pc[:, 0] / zs + cam.cx
+    v = cam.fy * pc[:, 1] / zs + cam.cy
+    r = 0.5 * (cam.fx + cam.fy) * jnp.exp(log_scales) / zs
+    o = jax.nn.sigmoid(logits)
+    order = jnp.argsort(jnp.where(valid, jax.lax.stop_gradient(z), jnp.inf), stable=True)
+    yy, xx = np.mgrid[0 : cam.height, 0 : cam.width]
+    px = jnp.asarray(xx.reshape(-1) + 0.5)
+    py = jnp.asarray(yy.reshape(-1) + 0.5)
+
+    def step(state, i):
+        trans_, alive = state
+        d2 = (px - u[i]) ** 2 + (py - v[i]) ** 2
+        alpha = jnp.minimum(0.99, o[i] * jnp.exp(-d2 / (2.0 * r[i] ** 2)))
+        hit = alive & valid[i] & (alpha >= 1.0 / 255.0)
+        t_next = trans_ * (1.0 - alpha)
+        stop = hit & (t_next < 1e-4)
+        comp = hit & ~stop
+        w = jnp.where(comp, alpha * trans_, 0.0)
+        return (jnp.where(comp, t_next, trans_), alive & ~stop), w
+
+    n_pix = px.shape[0]
+    _, w_sorted = jax.lax.scan(step, (jnp.ones(n_pix), jnp.ones(n_pix, bool)), order)
+    w = jnp.zeros((means.shape[0], n_pix)).at[order].set(w_sorted)
+    return w.T, z
+
+
+def _dense_render(params, cam: Camera):
+    w, z = _dense_weights(params, cam)
+    rgb = (w @ params["rgb"]).reshape(cam.height, cam.width, 3)
+    depth = (w @ z).reshape(cam.height, cam.width)
+    return rgb, depth
+
+
+def _params(g: Gaussians):
+    return {"means": g.means, "log_scales": g.log_scales, "logit_opacities": g.logit_opacities, "rgb": g.rgb}
+
+
+def _brute_diagonal(g: Gaussians, cam: Camera, depth_weight: float):
+    """diag(J^T J) from dense forward-mode Jacobians of the reference color and depth images."""
+    params = _params(g)
+    jac_rgb, jac_d = jax.jacfwd(lambda p: _dense_render(p, cam))(params)
+    return {
+        k: jnp.sum(jac_rgb[k] ** 2, axis=(0, 1, 2)) + depth_weight * jnp.sum(jac_d[k] ** 2, axis=(0, 1))
+        for k in params
+    }
+
+
+def _scene(n=30, seed=0, spread=1.0, center=(0.0, 0.0, 3.0), capacity=32):
+    """``n`` Gaussians in front of the identity camera, padded with inactive slots to ``capacity``."""
+    rng = np.random.default_rng(seed)
+    means = np.asarray(center) + rng.uniform([-spread, -spread, -0.8], [spread, spread, 0.8], (n, 3))
+    sigmas = rng.uniform(0.08, 0.25, n)
+    opac = rng.uniform(0.2, 0.995, n)
+    rgb = rng.uniform(0, 1, (n, 3))
+    return Gaussians.create(means, sigmas, opac, rgb, capacity=capacity)
+
+
+def _camera(width=32, height=32, w2c=None, f=None):
+    f = np.float64(f if f is not None else 0.9 * width)  # strong float64 leaves, as look_at gives
+    cx, cy = np.float64(width / 2 + 0.3), np.float64(height / 2 - 0.2)
+    return Camera(f, 1.05 * f, cx, cy, width, height, np.eye(4) if w2c is None else w2c)
+
+
+def _shifted(dx, dy=0.0):
+    w2c = np.eye(4)
+    w2c[:3, 3] = [-dx, -dy, 0.0]
+    return _camera(w2c=w2c)
+
+
+def _by_hand_eig(g, cam, h_train, lam, keep=None):
+    """EIG from one view's diagonal pytree: sum over kept Gaussians of H / (H_train + lam)."""
+    h = fisher.view_fisher_diagonal(g, cam)
+    per = 0.0
+    for k in ("means", "log_scales", "logit_opacities", "rgb"):
+        x = getattr(h, k) / (getattr(h_train, k) + lam)
+        per = per + (x.reshape(x.shape[0], -1).sum(-1))
+    keep = g.active_bool if keep is None else keep & g.active_bool
+    return float(jnp.sum(jnp.where(keep, per, 0.0)))
+
+
+# ---------------------------------------------------------------------------------- tests
+@pytest.mark.parametrize(
+    ("width", "height", "depth_weight"), [(32, 32, 0.0), (40, 24, 2.0)]
+)
+def test_view_fisher_diagonal_matches_dense_jacobian(width, height, depth_weight):
+    g = _scene(seed=width + height)
+    cam = _camera(width, height)
+    # The dense reference is a different renderer: check it renders the same image first.
+    out = render(g, cam)
+    ref_rgb, ref_depth = _dense_render(_params(g), cam)
+    np.testing.assert_allclose(out.rgb, ref_rgb, atol=1e-10)
+    np.testing.assert_allclose(out.depth, ref_depth, atol=1e-9)
+
+    h = fisher.view_fisher_diagonal(g, cam, depth_weight=depth_weight)
+    ref = _brute_diagonal(g, cam, depth_weight)
+    for k, r in ref.items():
+        got = getattr(h, k)
+        assert got.shape == r.shape and got.dtype == jnp.float64
+        assert float(jnp.max(r)) > 0.0, k
+        err = float(jnp.max(jnp.abs(got - r)) / jnp.max(jnp.abs(r)))
+        assert err <= 1e-4, (k, err)
+        # per entry, where not negligible
+        big = np.asarray(r) > 1e-6 * float(jnp.max(r))
+        np.testing.assert_allclose(np.asarray(got)[big], np.asarray(r)[big], rtol=1e-4)
+    inactive = ~np.asarray(g.active_bool)
+    assert inactive.any()
+    for k in ref:
+        assert np.all(np.asarray(getattr(h, k))[inactive] == 0.0)
+    assert h.active is g.active
+
+
+def test_culled_and_unseen_gaussians_get_zero():
+    g = _scene(n=6, seed=3)
+    means = np.asarray(g.means).copy()
+    means[0] = [0.0, 0.0, -2.0]  # behind the camera
+    means[1] = [40.0, 0.0, 3.0]  # outside the image
+    g = Gaussians(jnp.asarray(means), g.log_scales, g.logit_opacities, g.rgb, g.active)
+    h = fisher.view_fisher_diagonal(g, _camera())
+    packed = np.asarray(fisher.pack_parameters(h))
+    assert np.all(packed[:2] == 0.0)
+    assert np.all(packed[2:6].sum(-1) > 0.0)
+
+
+def test_accumulate_and_batched_scores_equal_one_at_a_time():
+    g = _scene(seed=1)
+    train = [_shifted(0.0), _shifted(0.3, 0.1)]
+    cands = [_shifted(-0.4), _shifted(0.5), _shifted(0.1, -0.3)]
+    h_train = fisher.accumulate(g, train, chunk=2)
+    singles = [fisher.view_fisher_diagonal(g, c) for c in train]
+    for k in ("means", "log_scales", "logit_opacities", "rgb"):
+        np.testing.assert_allclose(getattr(h_train, k), sum(getattr(s, k) for s in singles), rtol=1e-12)
+    # a stacked Camera and a list give the same scores; 3 candidates in chunks of 2 (padding path)
+    lam = 0.1
+    batched = fisher.eig_scores(g, stack_cameras(cands), h_train, lam=lam, chunk=2)
+    listed = fisher.eig_scores(g, cands, h_train, lam=lam, chunk=2)
+    one_by_one = [_by_hand_eig(g, c, h_train, lam) for c in cands]
+    assert batched.shape == (3,)
+    np.testing.assert_allclose(batched, one_by_one, rtol=1e-10)
+    np.testing.assert_allclose(listed, batched, rtol=1e-12)
+    assert len(set(np.round(np.asarray(batched), 6))) == 3  # distinct views, distinct scores
+
+
+def test_masked_score_is_the_restricted_sum():
+    g = _scene(seed=2)
+    h_train = fisher.accumulate(g, [_shifted(0.2)], chunk=2)
+    cands = [_shifted(0.0), _shifted(-0.5)]
+    mask = np.asarray(g.means[:, 0] > 0.0)  # some Gaussians only
+    assert 0 < mask.sum() < 30
+    got = fisher.eig_scores(g, cands, h_train, mask=jnp.asarray(mask), chunk=2)
+    want = [_by_hand_eig(g, c, h_train, 0.1, keep=jnp.asarray(mask)) for c in cands]
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+    full = fisher.eig_scores(g, cands, h_train, chunk=2)
+    assert np.all(np.asarray(got) < np.asarray(full))
+    # the masked and unmasked parts add up to the full score
+    rest = fisher.eig_scores(g, cands, h_train, mask=jnp.asarray(~mask), chunk=2)
+    np.testing.assert_allclose(np.asarray(got) + np.asarray(rest), full, rtol=1e-10)
+
+
+def test_unobserved_gaussians_score_higher():
+    left = _scene(n=15, seed=4, spread=0.5, center=(-2.0, 0.0, 3.0), capacity=15)
+    right = _scene(n=15, seed=5, spread=0.5, center=(2.0, 0.0, 3.0), capacity=15)
+    g = Gaussians.create(
+        np.concatenate([left.means, right.means]),
+        np.exp(np.concatenate([left.log_scales, right.log_scales])),
+        np.asarray(jax.nn.sigmoid(np.concatenate([left.logit_opacities, right.logit_opacities]))),
+        np.concatenate([left.rgb, right.rgb]),
+        capacity=32,
+    )
+    # both cameras sit at the origin-ish and look at one cluster each (same size, same focal)
+    look = lambda eye, tgt: look_at(eye, tgt, (0.0, -1.0, 0.0), width=32, height=32, fov_deg=60.0)  # noqa: E731
+    train = [look((-2.0, 0.0, 0.0), (-2.0, 0.0, 3.0)), look((-1.7, 0.2, 0.0), (-2.0, 0.0, 3.0))]
+    h_train = fisher.accumulate(g, train, chunk=2)
+    seen_again = look((-2.2, -0.1, 0.0), (-2.0, 0.0, 3.0))
+    unseen = look((2.2, -0.1, 0.0), (2.0, 0.0, 3.0))
+    scores = np.asarray(fisher.eig_scores(g, [seen_again, unseen], h_train, chunk=2))
+    # the two candidates carry comparable raw information ...
+    raw = [float(jnp.sum(fisher.pack_parameters(fisher.view_fisher_diagonal(g, c)))) for c in (seen_again, unseen)]
+    assert 0.1 < raw[0] / raw[1] < 10.0
+    # ... but the one of unobserved Gaussians gains far more
+    assert scores[1] > 5.0 * scores[0] > 0.0
+
+
+def test_uncertainty_image_composites_per_gaussian_uncertainty():
+    g = _scene(seed=6)
+    cam = _camera()
+    h_train = fisher.accumulate(g, [_shifted(0.3)], chunk=2)
+    img = fisher.uncertainty_image(g, cam, h_train, lam=0.1)
+    u = jnp.mean(1.0 / (fisher.pack_parameters(h_train) + 0.1), -1) * g.mask
+    w, _ = _dense_weights(_params(g), cam)
+    np.testing.assert_allclose(img, (w @ u).reshape(32, 32), rtol=1e-9, atol=1e-12)
+    assert img.shape == (32, 32) and float(jnp.max(img)) > 0.0
+
+
+def test_argument_errors():
+    g = _scene(seed=7)
+    cam = _camera()
+    with pytest.raises(ValueError, match="unbatched"):
+        fisher.view_fisher_diagonal(g, stack_cameras([cam, cam]))
+    with pytest.raises(ValueError, match="depth_weight"):
+        fisher.view_fisher_diagonal(g, cam, depth_weight=-1.0)
+    with pytest.raises(ValueError, match="lam"):
+        fisher.eig_scores(g, [cam], g, lam=0.0)
+    with pytest.raises(ValueError, match="mask"):
+        fisher.eig_scores(g, [cam], g, mask=jnp.ones(5, bool))
+    with pytest.raises(ValueError, match="cameras"):
+        fisher.accumulate(g, [])

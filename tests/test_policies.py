@@ -1,0 +1,139 @@
+"""Next-best-view policies (SPEC 7, 8): one interface by name, masks by hand, ray entropy by a dense reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from raem_jax import fisher, policies
+from raem_jax.policies import POLICIES, PolicyConfig, Selection, TrainState
+
+from test_fisher import _camera, _dense_weights, _params, _scene, _shifted
+
+CONFIG = PolicyConfig(chunk=2)
+
+
+def _dense_entropy(g, cam, keep):
+    """Per-pixel entropy of the kept Gaussians' normalized weights, from the dense reference weights."""
+    w, _ = _dense_weights(_params(g), cam)
+    w = np.asarray(w) * np.asarray(keep, float)[None]
+    s = w.sum(1, keepdims=True)
+    p = np.where(s > 0, w / np.where(s > 0, s, 1.0), 0.0)
+    h = -np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0), 1)
+    return h.reshape(cam.height, cam.width)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    g = _scene(seed=11)
+    train = [_shifted(0.0), _shifted(0.4, 0.2)]
+    cands = [_shifted(-0.6), _shifted(0.2, -0.3), _shifted(0.7, 0.4)]
+    state = policies.train_state(g, train, chunk=2)
+    means = np.asarray(g.means)
+    # a path passing right next to a few Gaussians (safety-critical waypoints) and far from the rest
+    path = np.stack([means[3] + [0.05, 0.0, 0.0], means[7] + [0.0, 0.04, 0.0], [0.0, 0.0, 0.5]])
+    return g, cands, state, path
+
+
+def test_ray_entropy_matches_dense_weights(setup):
+    g, cands, _, _ = setup
+    keep = np.asarray(g.means[:, 0] > 0.0) & np.asarray(g.active_bool)
+    img = policies.ray_entropy_image(g, cands[1])
+    np.testing.assert_allclose(img, _dense_entropy(g, cands[1], g.active_bool), atol=1e-9)
+    assert float(img.max()) > 0.5  # pixels with several contributions
+    for mask, k in ((None, g.active_bool), (jnp.asarray(keep), keep)):
+        got = policies.ray_entropy_scores(g, cands, mask=mask, chunk=2)
+        want = [_dense_entropy(g, c, k).sum() for c in cands]
+        np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def _by_hand_mask(g, path, radius_fn, floor=None, margin=0.05):
+    """M(p) from numpy distances: radius per waypoint from ``radius_fn(dist (K, N), sigma (N,))``."""
+    means, sig = np.asarray(g.means), np.exp(np.asarray(g.log_scales))
+    obst = np.array(g.active_bool)
+    if floor is not None:
+        obst &= means[:, 2] > floor + margin
+    dist = np.linalg.norm(means[None] - np.asarray(path)[:, None], axis=-1)
+    r = radius_fn(np.where(obst[None], dist, np.inf), sig)
+    return np.any(dist <= r[:, None], 0) & obst
+
+
+def test_masks_by_hand(setup):
+    g, _, _, path = setup
+    cfg = PolicyConfig(eps=0.1, beta1=0.2, beta2=1.0, radius=0.9)
+    kap = norm.pdf(norm.ppf(0.1)) / 0.1
+    avar = lambda d, s: np.min(d - kap * s[None], 1)  # noqa: E731
+    raem = _by_hand_mask(g, path, lambda d, s: 0.2 * np.exp(-avar(d, s)))
+    ed = _by_hand_mask(g, path, lambda d, s: 0.2 * np.exp(-np.min(d, 1)))
+    uni = _by_hand_mask(g, path, lambda d, s: np.full(d.shape[0], 0.9))
+    np.testing.assert_array_equal(policies.policy_mask("raem_fisherrf", g, path, cfg), raem)
+    np.testing.assert_array_equal(policies.policy_mask("raem_ray_entropy", g, path, cfg), raem)
+    np.testing.assert_array_equal(policies.policy_mask("expected_distance", g, path, cfg), ed)
+    np.testing.assert_array_equal(policies.policy_mask("uniform_radius", g, path, cfg), uni)
+    assert 0 < raem.sum() < uni.sum() < 30 and ed.sum() <= raem.sum()
+    floor = float(np.median(np.asarray(g.means)[:30, 2]))
+    cfg_floor = PolicyConfig(radius=0.9, floor_height=floor)
+    uni_floor = _by_hand_mask(g, path, lambda d, s: np.full(d.shape[0], 0.9), floor=floor)
+    np.testing.assert_array_equal(policies.policy_mask("uniform_radius", g, path, cfg_floor), uni_floor)
+    assert uni_floor.sum() < uni.sum()
+    for name in ("fisherrf", "ray_entropy", "random"):
+        assert policies.policy_mask(name, g, path, cfg) is None
+
+
+def test_each_policy_by_name(setup):
+    g, cands, state, path = setup
+    key = jax.random.PRNGKey(0)
+    unmasked_eig = fisher.eig_scores(g, cands, state.h_train, chunk=2)
+    for name in POLICIES:
+        sel = policies.select(name, g, path, cands, state, key, config=CONFIG)
+        assert isinstance(sel, Selection)
+        index, scores, mask_size, fell_back = sel
+        assert scores.shape == (3,) and bool(jnp.all(jnp.isfinite(scores)))
+        assert index == int(np.argmax(np.asarray(scores))) and isinstance(index, int)
+        assert fell_back is False
+        mask = policies.policy_mask(name, g, path, CONFIG)
+        if mask is None:
+            assert mask_size == 30  # every active Gaussian
+        else:
+            assert mask_size == int(mask.sum()) > 0
+        if name == "fisherrf":
+            np.testing.assert_allclose(scores, unmasked_eig, rtol=1e-12)
+        elif name in ("raem_fisherrf", "uniform_radius", "expected_distance"):
+            want = fisher.eig_scores(g, cands, state.h_train, mask=mask, chunk=2)
+            np.testing.assert_allclose(scores, want, rtol=1e-12)
+            assert np.all(np.asarray(scores) < np.asarray(unmasked_eig))
+        elif name == "raem_ray_entropy":
+            np.testing.assert_allclose(scores, policies.ray_entropy_scores(g, cands, mask=mask, chunk=2), rtol=1e-12)
+    # H_train may also be accumulated on the fly from the captured views
+    lazy = policies.select("fisherrf", g, path, cands, TrainState(None, state.cameras), None, config=CONFIG)
+    np.testing.assert_allclose(lazy.scores, unmasked_eig, rtol=1e-12)
+
+
+def test_empty_mask_falls_back_to_the_unmasked_score(setup):
+    g, cands, state, _ = setup
+    far = np.array([[0.0, 0.0, -40.0], [5.0, 0.0, -40.0]])  # every Gaussian ~40 m away: radius ~ 0
+    for masked, plain in (("raem_fisherrf", "fisherrf"), ("raem_ray_entropy", "ray_entropy")):
+        assert int(policies.policy_mask(masked, g, far, CONFIG).sum()) == 0
+        sel = policies.select(masked, g, far, cands, state, None, config=CONFIG)
+        ref = policies.select(plain, g, far, cands, state, None, config=CONFIG)
+        assert sel.fell_back is True and sel.mask_size == 0
+        np.testing.assert_allclose(sel.scores, ref.scores, rtol=1e-12)
+        assert sel.index == ref.index
+
+
+def test_random_policy_and_errors(setup):
+    g, cands, state, path = setup
+    a = policies.select("random", g, path, cands, None, jax.random.PRNGKey(1), config=CONFIG)
+    b = policies.select("random", g, path, cands, None, jax.random.PRNGKey(1), config=CONFIG)
+    c = policies.select("random", g, path, cands, None, jax.random.PRNGKey(2), config=CONFIG)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    assert not np.array_equal(np.asarray(a.scores), np.asarray(c.scores))
+    with pytest.raises(ValueError, match="key"):
+        policies.select("random", g, path, cands, None, None)
+    with pytest.raises(ValueError, match="unknown policy"):
+        policies.select("fisher", g, path, cands, state, None)
+    with pytest.raises(ValueError, match="TrainState"):
+        policies.select("raem_fisherrf", g, path, cands, None, None, config=CONFIG)
+    with pytest.raises(ValueError, match="eps"):
+        PolicyConfig(eps=1.5)
