@@ -1,15 +1,67 @@
-"""raem_jax: risk-aware active view acquisition (RaEM + FisherRF) on Gaussian splatting maps."""
+"""raem_jax: risk-aware active view acquisition (RaEM + FisherRF) on Gaussian splatting maps.
 
+Data flows one way: scenes -> ground truth -> mapping -> risk / Fisher -> policies -> experiment
+-> report. The stage modules are importable as ``raem_jax.<module>``; the names most used are
+re-exported here. ``raem_jax.render`` is the function; its module is ``raem_jax.render`` in
+``sys.modules`` (``from raem_jax.render import bin_tiles`` works as usual).
+"""
+
+from . import camera, frames, gaussians, groundtruth, mapping, metrics, ply, risk, scenes
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
+from .frames import Frame, read_frames, write_frames
 from .gaussians import MIN_CAPACITY, Gaussians, bucket_capacity
+from .groundtruth import RGBDRenderer, free_space, sample_candidate_cameras, surface_distance
+from .metrics import closest_distance, path_w2, w2_normal
+from .ply import load_ply, save_ply
+from .render import RenderOutput, pair_capacity, render, render_features
+from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
+from .scenes import Scene, load_scene
 
 __all__ = [
+    # modules
+    "camera",
+    "frames",
+    "gaussians",
+    "groundtruth",
+    "metrics",
+    "mapping",
+    "ply",
+    "risk",
+    "scenes",
+    # cameras and scenes
     "Camera",
-    "Gaussians",
-    "MIN_CAPACITY",
     "OPENGL_FROM_OPENCV",
-    "bucket_capacity",
     "look_at",
     "stack_cameras",
     "unstack_cameras",
+    "Scene",
+    "load_scene",
+    # ground truth
+    "RGBDRenderer",
+    "Frame",
+    "read_frames",
+    "write_frames",
+    "free_space",
+    "sample_candidate_cameras",
+    "surface_distance",
+    # Gaussian maps and rendering
+    "Gaussians",
+    "MIN_CAPACITY",
+    "bucket_capacity",
+    "load_ply",
+    "save_ply",
+    "RenderOutput",
+    "pair_capacity",
+    "render",
+    "render_features",
+    # risk and evaluation
+    "avar",
+    "value_at_risk",
+    "path_risk",
+    "obstacle_mask",
+    "masking_radius",
+    "environment_mask",
+    "closest_distance",
+    "path_w2",
+    "w2_normal",
 ]

@@ -63,6 +63,12 @@ TRANSMITTANCE_MIN = 1e-4
 TILE = 16
 #: Slots composited per iteration of the traversal loop (unrolled inside it).
 CHUNK = 8
+#: Tile side of the complete (uncapped) renders: lists of smaller tiles hold fewer splats per pixel,
+#: and complete renders do not depend on the tiling (the 16 x 16 tiles define only truncation).
+FINE_TILE = 8
+#: Pixels per block of tiles in the traversals: tiles are sorted by list length and processed in
+#: blocks of about this many pixels, each block's loop ending with its own longest list.
+BLOCK_PIXELS = 8192
 #: Smallest pair capacity bucket.
 MIN_PAIR_CAPACITY = 4096
 
@@ -95,6 +101,7 @@ class TileBins(eqx.Module):
     true_count: Int[Array, " t"]  # full list length of each tile (before any truncation)
     tiles_x: int = eqx.field(static=True)
     tiles_y: int = eqx.field(static=True)
+    tile: int = eqx.field(static=True, default=TILE)  # tile side in pixels
 
 
 class Traversal(eqx.Module):
@@ -128,7 +135,7 @@ def project(gaussians: Gaussians, camera: Camera) -> ProjectedGaussians:
     return ProjectedGaussians(jnp.stack([u, v], -1), radius, opacity, z, valid)
 
 
-def _tile_rects(proj: ProjectedGaussians, tiles_x: int, tiles_y: int):
+def _tile_rects(proj: ProjectedGaussians, tiles_x: int, tiles_y: int, tile: int = TILE):
     """Inclusive tile rectangle of every splat's opacity-aware square, and whether it touches any tile."""
     o = proj.opacity
     touches = proj.valid & (o > ALPHA_MIN)
@@ -136,8 +143,8 @@ def _tile_rects(proj: ProjectedGaussians, tiles_x: int, tiles_y: int):
     u, v = proj.uv[:, 0], proj.uv[:, 1]
 
     def span(center, n):
-        lo = jnp.floor(jnp.clip((center - ext) / TILE, -1.0, n)).astype(jnp.int32)
-        hi = jnp.floor(jnp.clip((center + ext) / TILE, -1.0, n)).astype(jnp.int32)
+        lo = jnp.floor(jnp.clip((center - ext) / tile, -1.0, n)).astype(jnp.int32)
+        hi = jnp.floor(jnp.clip((center + ext) / tile, -1.0, n)).astype(jnp.int32)
         return lo, hi
 
     x0, x1 = span(u, tiles_x)
@@ -149,14 +156,14 @@ def _tile_rects(proj: ProjectedGaussians, tiles_x: int, tiles_y: int):
     return x0, x1, y0, y1, touches
 
 
-def _tile_grid(width: int, height: int) -> tuple[int, int]:
-    return -(-width // TILE), -(-height // TILE)
+def _tile_grid(width: int, height: int, tile: int = TILE) -> tuple[int, int]:
+    return -(-width // tile), -(-height // tile)
 
 
-def count_pairs(proj: ProjectedGaussians, width: int, height: int) -> Int[Array, ""]:
+def count_pairs(proj: ProjectedGaussians, width: int, height: int, tile: int = TILE) -> Int[Array, ""]:
     """Number of (tile, splat) pairs: the sum of every splat's tile-rectangle area."""
-    tiles_x, tiles_y = _tile_grid(width, height)
-    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y)
+    tiles_x, tiles_y = _tile_grid(width, height, tile)
+    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y, tile)
     area = jnp.where(touches, (x1 - x0 + 1) * (y1 - y0 + 1), 0)
     return jnp.sum(area)
 
@@ -168,7 +175,8 @@ def _bucket(n: int) -> int:
 @functools.partial(jax.jit, static_argnames=())
 def _max_pairs(gaussians: Gaussians, cameras: Camera) -> Int[Array, ""]:
     def one(cam):
-        return count_pairs(project(gaussians, cam), cam.width, cam.height)
+        proj = project(gaussians, cam)
+        return jnp.maximum(count_pairs(proj, cam.width, cam.height, FINE_TILE), count_pairs(proj, cam.width, cam.height))
 
     if cameras.batch_shape:
         return jnp.max(jax.vmap(one)(cameras))
@@ -213,14 +221,14 @@ def depth_order(depth: Float[Array, " n"], valid: Bool[Array, " n"]) -> Int[Arra
 
 
 def bin_tiles(
-    proj: ProjectedGaussians, width: int, height: int, capacity: int
+    proj: ProjectedGaussians, width: int, height: int, capacity: int, *, tile: int = TILE
 ) -> TileBins:
     """Sort (tile, splat) pairs by tile, then by depth (ties: lower index first), in ``capacity`` slots.
 
     Pairs beyond ``capacity`` are dropped; ``true_count`` keeps every tile's full list length so
     that truncation is counted exactly.
     """
-    tiles_x, tiles_y = _tile_grid(width, height)
+    tiles_x, tiles_y = _tile_grid(width, height, tile)
     n_tiles = tiles_x * tiles_y
     n = proj.depth.shape[0]
     if n_tiles * max(n, 1) >= 2**32 - 1:
@@ -228,7 +236,7 @@ def bin_tiles(
             f"bin_tiles: {n_tiles} tiles x {n} Gaussians overflows the 32-bit sort key; "
             "render at a lower resolution or in parts"
         )
-    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y)
+    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y, tile)
     w = x1 - x0 + 1
     area = jnp.where(touches, w * (y1 - y0 + 1), 0)
     incl = jnp.cumsum(area)
@@ -241,12 +249,12 @@ def bin_tiles(
     g = jax.lax.cummax(starts)
     k = jnp.arange(capacity, dtype=jnp.int32)
     local = k - excl[g]
-    tile = (y0[g] + local // w[g]) * tiles_x + (x0[g] + local % w[g])
+    tile_id = (y0[g] + local // w[g]) * tiles_x + (x0[g] + local % w[g])
 
     order = depth_order(proj.depth, touches)
     rank = jnp.zeros(n, jnp.int32).at[order].set(ids)
     nn = jnp.uint32(max(n, 1))
-    key = tile.astype(jnp.uint32) * nn + rank[g].astype(jnp.uint32)
+    key = tile_id.astype(jnp.uint32) * nn + rank[g].astype(jnp.uint32)
     key = jnp.where(k < total, key, jnp.uint32(2**32 - 1))
     key = jnp.sort(key)
     gaussian = order[(key % nn).astype(jnp.int32)]
@@ -260,34 +268,26 @@ def bin_tiles(
     diff = diff.at[y0, x0].add(one).at[y0, x1 + 1].add(-one)
     diff = diff.at[y1 + 1, x0].add(-one).at[y1 + 1, x1 + 1].add(one)
     true_count = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:tiles_y, :tiles_x].reshape(-1)
-    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y)
+    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y, tile)
 
 
 # ---------------------------------------------------------------------------------- traversal
-def _pixel_grid(tiles_x: int, tiles_y: int, dtype) -> tuple[Array, Array]:
-    """Pixel-center coordinates (t, 256) of every tile's pixels, row-major within the tile."""
-    iy, ix = np.divmod(np.arange(TILE * TILE), TILE)
-    ty, tx = np.divmod(np.arange(tiles_x * tiles_y), tiles_x)
-    px = (tx[:, None] * TILE + ix[None, :] + 0.5).astype(np.float64)
-    py = (ty[:, None] * TILE + iy[None, :] + 0.5).astype(np.float64)
+def _pixel_grid(bins: "TileBins", dtype) -> tuple[Array, Array]:
+    """Pixel-center coordinates (t, tile^2) of every tile's pixels, row-major within the tile."""
+    tile = bins.tile
+    iy, ix = np.divmod(np.arange(tile * tile), tile)
+    ty, tx = np.divmod(np.arange(bins.tiles_x * bins.tiles_y), bins.tiles_x)
+    px = (tx[:, None] * tile + ix[None, :] + 0.5).astype(np.float64)
+    py = (ty[:, None] * tile + iy[None, :] + 0.5).astype(np.float64)
     return jnp.asarray(px, dtype), jnp.asarray(py, dtype)
 
 
-def _tiles_to_image(x: Array, tiles_x: int, tiles_y: int, width: int, height: int) -> Array:
-    """(t, 256, ...) tile-major pixels to an (h, w, ...) image."""
-    rest = x.shape[2:]
-    x = x.reshape((tiles_y, tiles_x, TILE, TILE) + rest)
-    x = jnp.moveaxis(x, 2, 1).reshape((tiles_y * TILE, tiles_x * TILE) + rest)
+def _tiles_to_image(x: Array, bins: "TileBins", width: int, height: int) -> Array:
+    """(t, tile^2, ...) tile-major pixels to an (h, w, ...) image."""
+    rest, tile = x.shape[2:], bins.tile
+    x = x.reshape((bins.tiles_y, bins.tiles_x, tile, tile) + rest)
+    x = jnp.moveaxis(x, 2, 1).reshape((bins.tiles_y * tile, bins.tiles_x * tile) + rest)
     return x[:height, :width]
-
-
-def _image_to_tiles(x: Array, tiles_x: int, tiles_y: int) -> Array:
-    """Inverse of :func:`_tiles_to_image` (zero padding to whole tiles)."""
-    h, w = x.shape[:2]
-    rest = x.shape[2:]
-    pad = [(0, tiles_y * TILE - h), (0, tiles_x * TILE - w)] + [(0, 0)] * len(rest)
-    x = jnp.pad(x, pad).reshape((tiles_y, TILE, tiles_x, TILE) + rest)
-    return jnp.moveaxis(x, 2, 1).reshape((tiles_y * tiles_x, TILE * TILE) + rest)
 
 
 class _Slot(eqx.Module):
@@ -304,35 +304,74 @@ class _Slot(eqx.Module):
     features: Float[Array, "f t"]
 
 
-def _slot(j, bins: TileBins, length, uv, radius, opacity, features_t, px, py):
-    idx = jnp.clip(bins.start + j, 0, bins.gaussian.shape[0] - 1)
+def _pair_table(proj: ProjectedGaussians, features, bins: TileBins):
+    """Per-pair rows ``(u, v, r, o, features...)`` in list order, gathered once per traversal."""
+    radius = jnp.where(proj.valid, proj.radius, 1.0)
+    per_splat = jnp.concatenate([proj.uv, radius[:, None], proj.opacity[:, None], features], 1)
+    return per_splat[bins.gaussian]
+
+
+def _chunk_rows(table, start, j0):
+    """Rows of list slots ``j0 .. j0 + CHUNK - 1`` of every tile: (t, CHUNK, k) and the pair indices."""
+    idx = jnp.clip(start[:, None] + j0 + jnp.arange(CHUNK, dtype=jnp.int32), 0, table.shape[0] - 1)
+    return table[idx], idx
+
+
+class _Blocks(eqx.Module):
+    """Tiles regrouped into blocks of similar list length, so each block's loop stops on its own."""
+
+    order: Int[Array, " m"]  # tile of each blocked slot (padded with tile 0)
+    inverse: Int[Array, " t"]  # blocked slot of each tile
+    start: Int[Array, "b bt"]
+    length: Int[Array, "b bt"]
+    px: Float[Array, "b bt q"]
+    py: Float[Array, "b bt q"]
+
+    def split(self, x):
+        """(t, ...) tile-major array -> (b, bt, ...) blocks."""
+        b, bt = self.start.shape
+        return x[self.order].reshape((b, bt) + x.shape[1:])
+
+    def merge(self, x):
+        """(b, bt, ...) blocks -> (t, ...) tile-major array."""
+        return x.reshape((-1,) + x.shape[2:])[self.inverse]
+
+
+def _blocks(bins: TileBins, length, dtype) -> _Blocks:
+    px, py = _pixel_grid(bins, dtype)
+    n_tiles, n_pix = px.shape
+    per_block = max(1, min(n_tiles, BLOCK_PIXELS // n_pix))
+    n_blocks = -(-n_tiles // per_block)
+    pad = n_blocks * per_block - n_tiles
+    order = jnp.argsort(-length, stable=True).astype(jnp.int32)  # longest lists first
+    order = jnp.concatenate([order, jnp.zeros(pad, jnp.int32)])
+    inverse = jnp.zeros(n_tiles, jnp.int32).at[order[:n_tiles]].set(jnp.arange(n_tiles, dtype=jnp.int32))
+    blocked_len = jnp.where(jnp.arange(order.shape[0]) < n_tiles, length[order], 0)
+    shape = (n_blocks, per_block)
+    return _Blocks(
+        order,
+        inverse,
+        bins.start[order].reshape(shape),
+        blocked_len.reshape(shape),
+        px[order].reshape(shape + (n_pix,)),
+        py[order].reshape(shape + (n_pix,)),
+    )
+
+
+def _slot(j, row, length, px, py, gid=None):
+    """Slot ``j`` of every tile from its gathered row (t, k)."""
     in_list = (j >= 0) & (j < length)
-    gid = jnp.where(in_list, bins.gaussian[idx], 0)
-    u, v, r, o = uv[gid, 0], uv[gid, 1], radius[gid], opacity[gid]
+    u, v, r, o = row[:, 0], row[:, 1], row[:, 2], row[:, 3]
     dx = px - u[:, None]
     dy = py - v[:, None]
     gauss = jnp.exp(-(dx * dx + dy * dy) * (0.5 / (r * r))[:, None])
     alpha = jnp.minimum(ALPHA_MAX, o[:, None] * gauss)
     alpha = jnp.where(in_list[:, None], alpha, 0.0)
-    return _Slot(gid, in_list, dx, dy, r, o, gauss, alpha, features_t[:, gid])
+    return _Slot(gid, in_list, dx, dy, r, o, gauss, alpha, row[:, 4:].T)
 
 
 def _list_length(bins: TileBins, tile_capacity: int | None):
     return bins.count if tile_capacity is None else jnp.minimum(bins.count, tile_capacity)
-
-
-def _chunked_loop(n_steps, step, state):
-    """``state = step(i, state)`` for ``i < n_steps`` (traced), CHUNK unrolled steps per iteration.
-
-    Steps past ``n_steps`` must be no-ops (they only run to fill the last chunk).
-    """
-
-    def body(carry):
-        i0, st = carry
-        st = jax.lax.fori_loop(0, CHUNK, lambda k, s: step(i0 + k, s), st, unroll=True)
-        return i0 + CHUNK, st
-
-    return jax.lax.while_loop(lambda c: c[0] < n_steps, body, (jnp.int32(0), state))[1]
 
 
 def forward_traversal(
@@ -350,45 +389,56 @@ def forward_traversal(
     and the :class:`Traversal` state that :func:`reverse_traversal` needs.
     """
     dtype = features.dtype
-    px, py = _pixel_grid(bins.tiles_x, bins.tiles_y, dtype)
-    n_tiles, n_feat = px.shape[0], features.shape[1]
+    n_feat = features.shape[1]
     length = _list_length(bins, tile_capacity)
-    max_len = jnp.max(length)
-    radius = jnp.where(proj.valid, proj.radius, 1.0)
-    features_t = features.T
+    blocks = _blocks(bins, length, dtype)
+    table = _pair_table(proj, features, bins)
 
-    def step(j, state):
-        trans, acc, ent, alive, end = state
-        s = _slot(j, bins, length, proj.uv, radius, proj.opacity, features_t, px, py)
-        hit = alive & (s.alpha >= ALPHA_MIN)
-        t_next = trans * (1.0 - s.alpha)
-        stop = hit & (t_next < TRANSMITTANCE_MIN)
-        comp = hit & ~stop
-        w = jnp.where(comp, s.alpha * trans, 0.0)
-        acc = tuple(a + w * s.features[f][:, None] for f, a in enumerate(acc))
-        if entropy:
-            wlogw = jnp.where(comp, w * jnp.log(jnp.where(comp, w, 1.0)), 0.0)
-            ent = tuple(e + wlogw * s.features[f][:, None] for f, e in enumerate(ent))
-        end = jnp.where(stop, j, end)
-        return jnp.where(comp, t_next, trans), acc, ent, alive & ~stop, end
+    def run_block(block):
+        start, length, px, py = block
+        max_len = jnp.max(length)
 
-    def chunk(carry):
-        j0, state = carry
-        state = jax.lax.fori_loop(0, CHUNK, lambda i, st: step(j0 + i, st), state, unroll=True)
-        return j0 + CHUNK, state
+        def step(j, row, state):
+            trans, acc, ent, alive, end = state
+            s = _slot(j, row, length, px, py)
+            hit = alive & (s.alpha >= ALPHA_MIN)
+            t_next = trans * (1.0 - s.alpha)
+            stop = hit & (t_next < TRANSMITTANCE_MIN)
+            comp = hit & ~stop
+            w = jnp.where(comp, s.alpha * trans, 0.0)
+            acc = tuple(a + w * s.features[f][:, None] for f, a in enumerate(acc))
+            if entropy:
+                wlogw = jnp.where(comp, w * jnp.log(jnp.where(comp, w, 1.0)), 0.0)
+                ent = tuple(e + wlogw * s.features[f][:, None] for f, e in enumerate(ent))
+            end = jnp.where(stop, j, end)
+            return jnp.where(comp, t_next, trans), acc, ent, alive & ~stop, end
 
-    def more(carry):
-        j0, (_, _, _, alive, _) = carry
-        return (j0 < max_len) & jnp.any(alive & (j0 < length)[:, None])
+        def chunk(carry):
+            j0, state = carry
+            rows, _ = _chunk_rows(table, start, j0)
+            for c in range(CHUNK):
+                state = step(j0 + c, rows[:, c], state)
+            return j0 + CHUNK, state
 
-    trans = jnp.ones((n_tiles, TILE * TILE), dtype)
-    acc = tuple(jnp.zeros((n_tiles, TILE * TILE), dtype) for _ in range(n_feat))
-    ent = acc if entropy else ()
-    alive = jnp.ones((n_tiles, TILE * TILE), bool)
-    end = jnp.broadcast_to(length[:, None], (n_tiles, TILE * TILE)).astype(jnp.int32)
-    _, (trans, acc, ent, _, end) = jax.lax.while_loop(more, chunk, (jnp.int32(0), (trans, acc, ent, alive, end)))
+        def more(carry):
+            j0, (_, _, _, alive, _) = carry
+            return (j0 < max_len) & jnp.any(alive & (j0 < length)[:, None])
+
+        trans = jnp.ones(px.shape, dtype)
+        acc = tuple(jnp.zeros(px.shape, dtype) for _ in range(n_feat))
+        ent = acc if entropy else ()
+        alive = jnp.ones(px.shape, bool)
+        end = jnp.broadcast_to(length[:, None], px.shape).astype(jnp.int32)
+        init = (jnp.int32(0), (trans, acc, ent, alive, end))
+        _, (trans, acc, ent, _, end) = jax.lax.while_loop(more, chunk, init)
+        return trans, jnp.stack(acc), (jnp.stack(ent) if entropy else jnp.zeros((), dtype)), end
+
+    trans, acc, ent, end = jax.lax.map(run_block, (blocks.start, blocks.length, blocks.px, blocks.py))
+    trans, end = blocks.merge(trans), blocks.merge(end)
+    acc = jnp.moveaxis(blocks.merge(jnp.moveaxis(acc, 2, 1)), 1, 0)
+    ent = jnp.moveaxis(blocks.merge(jnp.moveaxis(ent, 2, 1)), 1, 0) if entropy else None
     end = jnp.minimum(end, length[:, None])
-    return jnp.stack(acc), Traversal(trans, end, length), (jnp.stack(ent) if entropy else None)
+    return acc, Traversal(trans, end, length), ent
 
 
 class SlotContext(eqx.Module):
@@ -426,42 +476,59 @@ def reverse_traversal(
     """Back-to-front pass over the composited slots, reducing every slot over its pixels.
 
     The transmittance is rebuilt backwards from its final value, ``T_i = T_{i+1} / (1 - alpha_i)``.
-    ``slot_fn(ctx, carry) -> (rows, carry)`` maps a :class:`SlotContext` and its own carry (a pytree
-    of ``(t, 256)`` pixel arrays, e.g. the features composited behind the slot) to per-tile rows
-    ``(t, n_out)``; the rows are summed into the slot's splat, giving an ``(n, n_out)`` array (a
-    VJP, a Fisher second moment, ...).
+    ``slot_fn(ctx, carry) -> (rows, carry)`` maps a :class:`SlotContext` and its own carry to per-tile
+    rows ``(t, n_out)``; the rows are summed into the slot's splat, giving an ``(n, n_out)`` array (a
+    VJP, a Fisher second moment, ...). ``carry_init`` is a pytree of per-pixel ``(t, tile^2)``
+    arrays in tile order (e.g. the features composited behind the slot, or per-pixel constants
+    such as a cotangent, returned unchanged): tiles run in blocks, so ``slot_fn`` sees them, and
+    ``ctx``, for the tiles of one block at a time.
     """
     dtype = features.dtype
-    px, py = _pixel_grid(bins.tiles_x, bins.tiles_y, dtype)
     n = features.shape[0]
-    radius = jnp.where(proj.valid, proj.radius, 1.0)
-    features_t = features.T
-    max_end = jnp.max(trav.end)
+    table = _pair_table(proj, features, bins)
+    blocks = _blocks(bins, trav.length, dtype)
 
-    def step(i, state):
-        trans, carry, out = state
-        j = max_end - 1 - i
-        s = _slot(j, bins, trav.length, proj.uv, radius, proj.opacity, features_t, px, py)
-        contrib = (j < trav.end) & (s.alpha >= ALPHA_MIN)
-        one_minus = jnp.where(contrib, 1.0 - s.alpha, 1.0)
-        t_before = trans / one_minus
-        weight = jnp.where(contrib, s.alpha * t_before, 0.0)
-        unclamped = contrib & (s.opacity[:, None] * s.gauss < ALPHA_MAX)
-        a = jnp.where(unclamped, s.alpha, 0.0)  # d alpha / d log-gauss
-        inv_r2 = (1.0 / (s.radius * s.radius))[:, None]
-        dalpha_dtheta = (
-            a * s.dx * inv_r2,
-            a * s.dy * inv_r2,
-            a * (s.dx * s.dx + s.dy * s.dy) * inv_r2 / s.radius[:, None],
-            jnp.where(unclamped, s.gauss, 0.0),
-        )
-        ctx = SlotContext(s, contrib, t_before, one_minus, weight, dalpha_dtheta)
-        rows, carry = slot_fn(ctx, carry)
-        out = out.at[s.gid].add(jnp.where(s.in_list[:, None], rows, 0.0))
-        return jnp.where(contrib, t_before, trans), carry, out
+    def run_block(out, block):
+        start, length, px, py, end, trans, carry = block
+        n_chunks = -(-jnp.max(end) // CHUNK)
 
-    out = jnp.zeros((n, n_out), dtype)
-    _, _, out = _chunked_loop(max_end, step, (trav.transmittance, carry_init, out))
+        def step(j, row, gid, state):
+            trans, carry = state
+            s = _slot(j, row, length, px, py, gid)
+            contrib = (j < end) & (s.alpha >= ALPHA_MIN)
+            one_minus = jnp.where(contrib, 1.0 - s.alpha, 1.0)
+            t_before = trans / one_minus
+            weight = jnp.where(contrib, s.alpha * t_before, 0.0)
+            unclamped = contrib & (s.opacity[:, None] * s.gauss < ALPHA_MAX)
+            a = jnp.where(unclamped, s.alpha, 0.0)  # d alpha / d log-gauss
+            inv_r2 = (1.0 / (s.radius * s.radius))[:, None]
+            dalpha_dtheta = (
+                a * s.dx * inv_r2,
+                a * s.dy * inv_r2,
+                a * (s.dx * s.dx + s.dy * s.dy) * inv_r2 / s.radius[:, None],
+                jnp.where(unclamped, s.gauss, 0.0),
+            )
+            ctx = SlotContext(s, contrib, t_before, one_minus, weight, dalpha_dtheta)
+            rows, carry = slot_fn(ctx, carry)
+            rows = jnp.where(s.in_list[:, None], rows, 0.0)
+            return (jnp.where(contrib, t_before, trans), carry), rows
+
+        def body(loop):
+            k, state, out = loop
+            j0 = (n_chunks - 1 - k) * CHUNK  # chunks from the back, slots within it backwards
+            rows, idx = _chunk_rows(table, start, j0)
+            gids = bins.gaussian[idx]
+            results = [None] * CHUNK
+            for c in reversed(range(CHUNK)):
+                state, results[c] = step(j0 + c, rows[:, c], gids[:, c], state)
+            return k + 1, state, out.at[gids].add(jnp.stack(results, 1))
+
+        _, _, out = jax.lax.while_loop(lambda c: c[0] < n_chunks, body, (jnp.int32(0), (trans, carry), out))
+        return out, None
+
+    per_pixel = (trav.end, trav.transmittance, carry_init)
+    xs = (blocks.start, blocks.length, blocks.px, blocks.py) + jax.tree.map(blocks.split, per_pixel)
+    out, _ = jax.lax.scan(run_block, jnp.zeros((n, n_out), dtype), xs)
     return out
 
 
@@ -487,18 +554,19 @@ def _composite_bwd(tile_capacity, res, g_acc):
     proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
     n_feat = features.shape[1]
 
-    g = tuple(g_acc)  # cotangent of each composited feature, (t, 256) each
-
-    def slot_fn(ctx: SlotContext, g_after):
-        # The loss's cotangent contracted with the features behind the slot is one carry.
+    def slot_fn(ctx: SlotContext, carry):
+        # The cotangent of every feature rides in the carry (it is per pixel, blocked with the
+        # tiles); the cotangent contracted with the features behind the slot is the running sum.
+        g_after, g = carry
         f_i = ctx.slot.features
         g_value = sum(gf * f_i[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
         g_alpha = jnp.where(ctx.contrib, g_value * ctx.trans - g_after / ctx.one_minus, 0.0)
         g_theta = [jnp.sum(g_alpha * d, 1) for d in ctx.dalpha_dtheta]
         g_feat = [jnp.sum(ctx.weight * gf, 1) for gf in g]
-        return jnp.stack(g_theta + g_feat, -1), g_after + ctx.weight * g_value
+        return jnp.stack(g_theta + g_feat, -1), (g_after + ctx.weight * g_value, g)
 
-    out = reverse_traversal(proj, features, bins, trav, slot_fn, jnp.zeros_like(trav.transmittance), 4 + n_feat)
+    carry = (jnp.zeros_like(trav.transmittance), tuple(g_acc))
+    out = reverse_traversal(proj, features, bins, trav, slot_fn, carry, 4 + n_feat)
     out = jnp.where(valid[:, None], out, 0.0)
     return out[:, :2], out[:, 2], out[:, 3], out[:, 4:], None
 
@@ -522,12 +590,18 @@ def composite(
         jax.tree.map(jax.lax.stop_gradient, bins),
     )
     acc = _composite(proj.uv, proj.radius, proj.opacity, features, static_arrays, tile_capacity)
-    return _tiles_to_image(jnp.moveaxis(acc, 0, -1), bins.tiles_x, bins.tiles_y, width, height)
+    return _tiles_to_image(jnp.moveaxis(acc, 0, -1), bins, width, height)
 
 
 def _overflow(bins: TileBins, tile_capacity: int | None) -> Int[Array, ""]:
-    kept = _list_length(bins, tile_capacity)
-    return jnp.sum(kept < bins.true_count).astype(jnp.int32)
+    """Number of 16 x 16 tiles whose list was truncated (by ``tile_capacity`` or the pair capacity)."""
+    cut = (_list_length(bins, tile_capacity) < bins.true_count).reshape(bins.tiles_y, bins.tiles_x)
+    k = TILE // bins.tile
+    if k > 1:
+        ty, tx = -(-bins.tiles_y // k), -(-bins.tiles_x // k)
+        cut = jnp.pad(cut, ((0, ty * k - bins.tiles_y), (0, tx * k - bins.tiles_x)))
+        cut = cut.reshape(ty, k, tx, k).any(axis=(1, 3))
+    return jnp.sum(cut).astype(jnp.int32)
 
 
 def _is_traced(*trees) -> bool:
@@ -547,7 +621,8 @@ def _resolve_capacity(gaussians, camera, pair_cap):
 @functools.partial(jax.jit, static_argnames=("tile_capacity", "pair_cap"))
 def _render(gaussians: Gaussians, camera: Camera, extra, tile_capacity, pair_cap):
     proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap)
+    tile = TILE if tile_capacity is not None else FINE_TILE
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=tile)
     feats = [gaussians.rgb, proj.depth[:, None], jnp.ones_like(proj.depth)[:, None]]
     if extra is not None:
         feats.append(extra)
