@@ -102,6 +102,8 @@ class TileBins(eqx.Module):
     tiles_x: int = eqx.field(static=True)
     tiles_y: int = eqx.field(static=True)
     tile: int = eqx.field(static=True, default=TILE)  # tile side in pixels
+    width: int | None = eqx.field(static=True, default=None)  # image size (None: whole tiles)
+    height: int | None = eqx.field(static=True, default=None)
 
 
 class Traversal(eqx.Module):
@@ -268,7 +270,7 @@ def bin_tiles(
     diff = diff.at[y0, x0].add(one).at[y0, x1 + 1].add(-one)
     diff = diff.at[y1 + 1, x0].add(-one).at[y1 + 1, x1 + 1].add(one)
     true_count = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:tiles_y, :tiles_x].reshape(-1)
-    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y, tile)
+    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y, tile, width, height)
 
 
 # ---------------------------------------------------------------------------------- traversal
@@ -326,6 +328,7 @@ class _Blocks(eqx.Module):
     length: Int[Array, "b bt"]
     px: Float[Array, "b bt q"]
     py: Float[Array, "b bt q"]
+    inside: Bool[Array, "b bt q"]  # pixel lies in the image (not in a partial tile's padding)
 
     def split(self, x):
         """(t, ...) tile-major array -> (b, bt, ...) blocks."""
@@ -348,6 +351,9 @@ def _blocks(bins: TileBins, length, dtype) -> _Blocks:
     inverse = jnp.zeros(n_tiles, jnp.int32).at[order[:n_tiles]].set(jnp.arange(n_tiles, dtype=jnp.int32))
     blocked_len = jnp.where(jnp.arange(order.shape[0]) < n_tiles, length[order], 0)
     shape = (n_blocks, per_block)
+    width = bins.width or bins.tiles_x * bins.tile
+    height = bins.height or bins.tiles_y * bins.tile
+    inside = (px[order] < width) & (py[order] < height)
     return _Blocks(
         order,
         inverse,
@@ -355,6 +361,7 @@ def _blocks(bins: TileBins, length, dtype) -> _Blocks:
         blocked_len.reshape(shape),
         px[order].reshape(shape + (n_pix,)),
         py[order].reshape(shape + (n_pix,)),
+        inside.reshape(shape + (n_pix,)),
     )
 
 
@@ -448,7 +455,8 @@ class SlotContext(eqx.Module):
     before it, ``weight = alpha T`` its compositing weight and ``dalpha_dtheta`` the derivatives
     ``d alpha / d (u, v, r, o)`` (zero where alpha is clamped at 0.99). With ``after_f`` the sum of
     ``w_k f_k`` over the slots behind this one (a carry of ``slot_fn``, see :meth:`d_alpha`),
-    ``d out_f / d alpha = f T - after_f / (1 - alpha)``.
+    ``d out_f / d alpha = f T - after_f / (1 - alpha)``. Pixels of a partial tile that lie outside
+    the image are never ``contrib``.
     """
 
     slot: _Slot
@@ -489,13 +497,13 @@ def reverse_traversal(
     blocks = _blocks(bins, trav.length, dtype)
 
     def run_block(out, block):
-        start, length, px, py, end, trans, carry = block
+        start, length, px, py, inside, end, trans, carry = block
         n_chunks = -(-jnp.max(end) // CHUNK)
 
         def step(j, row, gid, state):
             trans, carry = state
             s = _slot(j, row, length, px, py, gid)
-            contrib = (j < end) & (s.alpha >= ALPHA_MIN)
+            contrib = (j < end) & (s.alpha >= ALPHA_MIN) & inside
             one_minus = jnp.where(contrib, 1.0 - s.alpha, 1.0)
             t_before = trans / one_minus
             weight = jnp.where(contrib, s.alpha * t_before, 0.0)
@@ -527,7 +535,7 @@ def reverse_traversal(
         return out, None
 
     per_pixel = (trav.end, trav.transmittance, carry_init)
-    xs = (blocks.start, blocks.length, blocks.px, blocks.py) + jax.tree.map(blocks.split, per_pixel)
+    xs = (blocks.start, blocks.length, blocks.px, blocks.py, blocks.inside) + jax.tree.map(blocks.split, per_pixel)
     out, _ = jax.lax.scan(run_block, jnp.zeros((n, n_out), dtype), xs)
     return out
 
