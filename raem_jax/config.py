@@ -1,0 +1,220 @@
+"""Configuration as frozen dataclasses, loaded strictly from TOML.
+
+Any frozen dataclass is a config: :func:`load_config` builds it (nested dataclasses from TOML
+tables) and rejects unknown keys, missing required keys and values of the wrong type with a
+``ValueError`` that names the key; :func:`dump_config` writes the resolved config back as TOML,
+so a run directory records exactly what ran. The stage configs that exist so far live here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+__all__ = ["CameraConfig", "RiskConfig", "dump_config", "load_config", "ConfigError"]
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config that cannot be loaded: unknown key, missing key, wrong type or bad value."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Captured views (SPEC 2): image size in pixels, horizontal field of view, clip range (m)."""
+
+    width: int = 256
+    height: int = 256
+    fov_deg: float = 90.0
+    near: float = 0.01
+    far: float = 100.0
+
+    def __post_init__(self):
+        if self.width < 1 or self.height < 1:
+            raise ConfigError(f"camera: width and height must be positive, got {self.width} x {self.height}")
+        if not 0.0 < self.fov_deg < 180.0:
+            raise ConfigError(f"camera.fov_deg must be in (0, 180), got {self.fov_deg}")
+        if not 0.0 < self.near < self.far:
+            raise ConfigError(f"camera: need 0 < near < far, got near={self.near}, far={self.far}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskConfig:
+    """Risk assessment and RaEM (SPEC 6, 7): AV@R level, masking radius, obstacle rules."""
+
+    eps: float = 0.1
+    beta1: float = 0.2
+    beta2: float = 1.0
+    levelset_cutoff: float = 0.5
+    floor_margin: float = 0.05
+    exclude_floor: bool = True
+    robot_radius: float = 0.0
+    min_opacity: float = 0.0
+    segment_samples: int = 0
+
+    def __post_init__(self):
+        if not 0.0 < self.eps < 1.0:
+            raise ConfigError(f"risk.eps must be in (0, 1), got {self.eps}")
+        for name in ("beta1", "levelset_cutoff"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"risk.{name} must be positive, got {getattr(self, name)}")
+        for name in ("beta2", "floor_margin", "robot_radius", "min_opacity", "segment_samples"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"risk.{name} must be non-negative, got {getattr(self, name)}")
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp, where: str):
+    """``value`` (from TOML) as type ``tp``, or a ConfigError naming ``where``."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(f"{where}: {value!r} matches none of {' | '.join(_type_name(a) for a in args)}")
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise ConfigError(f"{where}: {value!r} is not one of {list(typing.get_args(tp))}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        args = typing.get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+            return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        item = args[0] if args else Any
+        items = [_convert(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: expected a table for {tp.__name__}, got {type(value).__name__}")
+        return _build(tp, value, where)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported config type {_type_name(tp)}")
+
+
+def _build(cls: type[T], table: Mapping, where: str) -> T:
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{where or cls.__name__}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+            f"expected one of {', '.join(sorted(fields))}"
+        )
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"{where}.{name}" if where else name
+        if name in table:
+            kwargs[name] = _convert(table[name], hints[name], key)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{key}: required key is missing")
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where or cls.__name__}: {e}") from e
+
+
+def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None, *, section: str | None = None) -> T:
+    """Build the frozen dataclass ``cls`` from a TOML file, a TOML string or a mapping, strictly.
+
+    ``None`` gives the defaults. ``section`` picks one table of the document (e.g. ``"risk"``).
+    """
+    if not (dataclasses.is_dataclass(cls) and isinstance(cls, type)):
+        raise TypeError(f"load_config: {cls!r} is not a dataclass type")
+    if source is None:
+        table: Mapping = {}
+    elif isinstance(source, Mapping):
+        table = source
+    else:
+        text, origin = None, None
+        if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
+            path = Path(source)
+            if not path.is_file():
+                raise ConfigError(f"config file not found: {path}")
+            text, origin = path.read_text(), str(path)
+        else:
+            text, origin = str(source), "<string>"
+        try:
+            table = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{origin}: not valid TOML: {e}") from e
+    if section is not None:
+        if section not in table:
+            raise ConfigError(f"config has no [{section}] table")
+        table = table[section]
+    return _build(cls, table, section or "")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ConfigError(f"dump_config: cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def dump_config(config, *, section: str | None = None) -> str:
+    """TOML text of a config dataclass (nested dataclasses become tables); ``load_config`` reads it back."""
+    lines: list[str] = []
+    tables: list[tuple[str, Any]] = []
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v):
+            tables.append((f.name, v))
+        elif v is not None:
+            lines.append(f"{f.name} = {_toml_value(v)}")
+    out = []
+    if section:
+        out.append(f"[{section}]")
+    out += lines
+    for name, sub in tables:
+        out.append("")
+        out.append(dump_config(sub, section=f"{section}.{name}" if section else name).rstrip())
+    return "\n".join(out) + "\n"
