@@ -5,15 +5,18 @@ The renderer has three stages, each a pure function:
 1. :func:`project` maps Gaussians to image-space splats (center ``(u, v)`` in pixels, screen radius
    ``r = f s / z`` with ``f = (fx + fy) / 2``, opacity, camera depth ``z``). Gaussians with
    ``z <= near`` or ``z >= far`` are culled.
-2. :func:`bin_tiles` assigns splats to the 16 x 16 tiles their square of half-width
+2. :func:`bin_tiles` assigns splats to the tiles their square of half-width
    ``r sqrt(2 ln(255 o))`` overlaps and sorts every tile's list front to back. Lists live in one
    flat array of (tile, depth-rank) keys, so a tile's list may be of any length; its size, the
-   *pair capacity*, is a static shape (see :func:`pair_capacity`).
-3. :func:`composite` blends per-splat features front to back for every pixel of every tile at
-   once, scanning the tile lists slot by slot in fixed-size chunks until every pixel has ended (the
-   1e-4 transmittance rule) or the lists are exhausted. Its custom VJP rebuilds the transmittance
-   backwards from its final value, as the reference CUDA rasterizers do; the same reverse
-   traversal (:func:`reverse_traversal`) gives Fisher diagonals and any other per-slot reduction.
+   *pair capacity*, is a static shape (see :func:`pair_capacity`). Capped renders use SPEC 4's
+   16 x 16 tiles; complete renders, which do not depend on the tiling, use 8 x 8 tiles
+   (:data:`FINE_TILE`), whose shorter lists cost less per pixel.
+3. :func:`composite` blends per-splat features front to back for every pixel of a block of tiles
+   at once, scanning the tile lists slot by slot in chunks until every pixel has ended (the 1e-4
+   transmittance rule) or the lists are exhausted; tiles are sorted by list length into blocks
+   that stop on their own. Its custom VJP rebuilds the transmittance backwards from its final
+   value, as the reference CUDA rasterizers do; the same reverse traversal
+   (:func:`reverse_traversal`) gives Fisher diagonals and any other per-slot reduction.
 
 :func:`render` chains them into ``RenderOutput(rgb, depth, silhouette, overflow)``.
 """
@@ -93,7 +96,7 @@ class ProjectedGaussians(eqx.Module):
 
 
 class TileBins(eqx.Module):
-    """Front-to-back splat lists of every 16 x 16 tile, packed in one flat array."""
+    """Front-to-back splat lists of every tile, packed in one flat array."""
 
     gaussian: Int[Array, " p"]  # splat index of each sorted pair
     start: Int[Array, " t"]  # first pair of each tile
@@ -109,8 +112,8 @@ class TileBins(eqx.Module):
 class Traversal(eqx.Module):
     """Per-pixel state left by the forward traversal, enough to run it backwards."""
 
-    transmittance: Float[Array, "t 256"]  # final transmittance T
-    end: Int[Array, "t 256"]  # slots composited before the pixel's list ended
+    transmittance: Float[Array, "t q"]  # final transmittance T of each of a tile's q pixels
+    end: Int[Array, "t q"]  # slots composited before the pixel's list ended
     length: Int[Array, " t"]  # slots scanned per tile (list length, capped)
 
 
@@ -297,12 +300,12 @@ class _Slot(eqx.Module):
 
     gid: Int[Array, " t"]  # splat index per tile
     in_list: Bool[Array, " t"]  # the tile's list reaches this slot
-    dx: Float[Array, "t 256"]  # pixel center - splat center, x (px)
-    dy: Float[Array, "t 256"]
+    dx: Float[Array, "t q"]  # pixel center - splat center, x (px)
+    dy: Float[Array, "t q"]
     radius: Float[Array, " t"]
     opacity: Float[Array, " t"]
-    gauss: Float[Array, "t 256"]  # exp(-d^2 / (2 r^2))
-    alpha: Float[Array, "t 256"]  # min(0.99, o * gauss), 0 past the list's end
+    gauss: Float[Array, "t q"]  # exp(-d^2 / (2 r^2))
+    alpha: Float[Array, "t q"]  # min(0.99, o * gauss), 0 past the list's end
     features: Float[Array, "f t"]
 
 
@@ -388,7 +391,7 @@ def forward_traversal(
     *,
     tile_capacity: int | None = None,
     entropy: bool = False,
-) -> tuple[Float[Array, "f t 256"], Traversal, Float[Array, "f t 256"] | None]:
+) -> tuple[Float[Array, "f t q"], Traversal, Float[Array, "f t q"] | None]:
     """Front-to-back compositing of ``features`` over every tile's list: ``sum_i w_i f_i``.
 
     ``w_i = alpha_i T_i``. With ``entropy=True`` it also accumulates ``sum_i w_i log(w_i) f_i``
@@ -460,13 +463,13 @@ class SlotContext(eqx.Module):
     """
 
     slot: _Slot
-    contrib: Bool[Array, "t 256"]
-    trans: Float[Array, "t 256"]
-    one_minus: Float[Array, "t 256"]  # 1 - alpha where composited, else 1
-    weight: Float[Array, "t 256"]
-    dalpha_dtheta: tuple[Float[Array, "t 256"], ...]
+    contrib: Bool[Array, "t q"]
+    trans: Float[Array, "t q"]
+    one_minus: Float[Array, "t q"]  # 1 - alpha where composited, else 1
+    weight: Float[Array, "t q"]
+    dalpha_dtheta: tuple[Float[Array, "t q"], ...]
 
-    def d_alpha(self, value: Float[Array, " t"], after: Float[Array, "t 256"]) -> Float[Array, "t 256"]:
+    def d_alpha(self, value: Float[Array, " t"], after: Float[Array, "t q"]) -> Float[Array, "t q"]:
         """``d out / d alpha`` at every pixel for an output composited from per-splat ``value``."""
         d = value[:, None] * self.trans - after / self.one_minus
         return jnp.where(self.contrib, d, 0.0)

@@ -1,0 +1,88 @@
+"""The Gaussian scene pytree (SPEC 3): capacity buckets, active mask, gradients and optax updates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from raem_jax import Gaussians, bucket_capacity
+from raem_jax.gaussians import INACTIVE_LOGIT, quat_to_rotmat
+
+
+def scene(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return Gaussians.create(rng.normal(size=(n, 3)), rng.uniform(0.01, 0.1, n), rng.uniform(0.1, 0.9, n), rng.uniform(0, 1, (n, 3)))
+
+
+@pytest.mark.parametrize("n,cap", [(0, 1024), (1, 1024), (1024, 1024), (1025, 2048), (5000, 8192)])
+def test_bucket_capacity(n, cap):
+    assert bucket_capacity(n) == cap
+
+
+def test_create_values_and_errors():
+    g = Gaussians.create([[0, 0, 1.0]], 0.05, 0.8, [[0.2, 0.3, 0.4]])
+    assert float(g.sigmas[0]) == pytest.approx(0.05) and float(g.opacities[0]) == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="sigmas"):
+        Gaussians.create([[0, 0, 1.0]], -0.1)
+    with pytest.raises(ValueError, match="opacities"):
+        Gaussians.create([[0, 0, 1.0]], 0.1, 1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        Gaussians(jnp.array([[np.nan, 0, 0]]), jnp.zeros(1), jnp.zeros(1), jnp.zeros((1, 3)))
+    with pytest.raises(ValueError, match="shape"):
+        Gaussians(jnp.zeros((2, 3)), jnp.zeros(3), jnp.zeros(2), jnp.zeros((2, 3)))
+
+
+def test_append_prune_compact_keep_order_and_buckets():
+    a, b = scene(700, 1), scene(500, 2)
+    ab = a.with_capacity(1024).append(b)
+    assert ab.capacity == 2048 and ab.num_active() == 1200
+    np.testing.assert_allclose(ab.means[:700], a.means)
+    np.testing.assert_allclose(ab.means[700:1200], b.means)
+    assert float(ab.logit_opacities[1500]) == INACTIVE_LOGIT
+    keep = np.arange(2048) % 2 == 0
+    pruned = ab.prune(keep)
+    assert pruned.num_active() == 600 and pruned.capacity == 2048
+    compact = pruned.compact()
+    assert compact.capacity == 1024 and compact.num_active() == 600
+    np.testing.assert_allclose(compact.means[:350], a.means[::2])
+    small = scene(10).prune_transparent(0.5)
+    np.testing.assert_array_equal(np.asarray(small.active_bool), np.asarray(scene(10).opacities >= 0.5))
+
+
+def test_grad_and_adam_leave_the_mask_alone():
+    g = scene(8).with_capacity(16)
+
+    def loss(g):
+        return jnp.sum((g.means**2).sum(1) * g.mask) + jnp.sum(g.rgb * g.mask[:, None])
+
+    grads = jax.grad(loss)(g)
+    assert float(jnp.abs(grads.active).max()) == 0.0
+    assert float(jnp.abs(grads.means[8:]).max()) == 0.0
+    opt = optax.adam(1e-2)
+    state = opt.init(g)
+    updates, state = opt.update(grads, state, g)
+    g2 = optax.apply_updates(g, updates)
+    np.testing.assert_array_equal(np.asarray(g2.active), np.asarray(g.active))
+    assert not np.allclose(np.asarray(g2.means[:8]), np.asarray(g.means[:8]))
+
+
+def test_anisotropic_covariance_against_rotation_of_a_diagonal():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(5, 4))
+    ls = np.log(rng.uniform(0.01, 0.2, (5, 3)))
+    g = Gaussians(jnp.zeros((5, 3)), jnp.asarray(ls.mean(1)), jnp.zeros(5), jnp.zeros((5, 3)), None, jnp.asarray(ls), jnp.asarray(q))
+    cov = np.asarray(g.covariances())
+    for i in range(5):
+        R = np.asarray(quat_to_rotmat(jnp.asarray(q[i : i + 1])))[0]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(cov[i], R @ np.diag(np.exp(2 * ls[i])) @ R.T, atol=1e-14)
+    with pytest.raises(ValueError, match="together"):
+        Gaussians(jnp.zeros((5, 3)), jnp.zeros(5), jnp.zeros(5), jnp.zeros((5, 3)), None, jnp.asarray(ls), None)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_dtype_is_kept(dtype):
+    g = Gaussians.create(np.zeros((3, 3)), 0.1, dtype=dtype).with_capacity(1024)
+    assert g.dtype == dtype and g.mask.dtype == dtype
+    assert g.astype(jnp.float32).dtype == jnp.float32
