@@ -46,6 +46,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+try:  # the tile side of complete renders (8 x 8 tiles), as render() bins them
+    from .render import FINE_TILE
+except ImportError:  # pragma: no cover - older renderer
+    from .render import TILE as FINE_TILE
 from .render import (
     SlotContext,
     TileBins,
@@ -152,17 +156,20 @@ def tiles_to_image(x: Float[Array, "t p"], bins: TileBins, width: int, height: i
     return image.at[py[keep], px[keep]].set(x[keep])
 
 
-def _moment_slot_fn(n_feat: int, depth_weight, inside):
+def _moment_slot_fn(n_feat: int, depth_weight):
     """The reverse-traversal reduction: 27 pixel sums of second moments per slot.
 
     ``d alpha / d (u, v, r, o) = G (o dx / r^2, o dy / r^2, o d^2 / r^3, 1)`` with ``G`` the unclamped
     Gaussian falloff (0 where alpha is clamped or not composited), so the pixel sums are taken over
     the basis ``(dx, dy, d^2, 1)`` and the per-slot constants applied after the reduction.
     ``d out_k / d alpha`` needs no masking: it only enters multiplied by ``G`` or ``w``, both 0
-    where the slot is not composited.
+    where the slot is not composited. The carry holds the features composited behind the slot and
+    the 0/1 mask of the pixels inside the image (None when the tiles cover it exactly), per pixel
+    so that it follows the traversal's tile order.
     """
 
-    def slot_fn(ctx: SlotContext, after):
+    def slot_fn(ctx: SlotContext, carry):
+        after, inside = carry
         s = ctx.slot
         vals = s.features  # (F, t): r, g, b[, z]
         inv_om = 1.0 / ctx.one_minus
@@ -170,8 +177,7 @@ def _moment_slot_fn(n_feat: int, depth_weight, inside):
         w = ctx.weight
         g = ctx.dalpha_dtheta[3]
         if inside is not None:
-            m = jnp.asarray(inside, w.dtype)
-            g, w = g * m, w * m
+            g, w = g * inside, w * inside
         dx, dy = s.dx, s.dy
         d2 = dx * dx + dy * dy
         a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
@@ -202,7 +208,7 @@ def _moment_slot_fn(n_feat: int, depth_weight, inside):
             rows += [jnp.zeros_like(o)] * 4
         rows.append(jnp.sum(w * w, 1))
         after = tuple(after[k] + ctx.weight * vals[k][:, None] for k in range(n_feat))
-        return jnp.stack(rows, -1), after
+        return jnp.stack(rows, -1), (after, inside)
 
     return slot_fn
 
@@ -222,17 +228,16 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched)."""
     dtype = gaussians.dtype
     proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
     feats = [gaussians.rgb] + ([proj.depth[:, None]] if with_depth else [])
     feats = jnp.concatenate(feats, -1)
     n_feat = feats.shape[1]
     _, trav, _ = forward_traversal(proj, feats, bins)
     inside = inside_image(bins, camera.width, camera.height)
+    inside = None if inside is None else jnp.asarray(inside, dtype)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    rows = reverse_traversal(
-        proj, feats, bins, trav, _moment_slot_fn(n_feat, dw, inside), after0, _N_MOMENTS
-    )
+    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), (after0, inside), _N_MOMENTS)
     idx, scale = _moment_layout(dw)
     rows = jnp.concatenate([rows, jnp.zeros_like(rows[:, :1])], -1)
     moments = rows[:, idx] * scale.astype(dtype)  # (N, 8, 8)
@@ -252,8 +257,12 @@ def _view_hessian_jit(gaussians, camera, depth_weight, pair_cap, with_depth):
 
 @functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
 def _chunk_hessian(gaussians, cameras, depth_weight, pair_cap, with_depth):
-    """Packed diagonals (c, N, 8) of a fixed-size chunk of stacked views (vmapped)."""
-    return jax.vmap(lambda c: _view_hessian(gaussians, c, depth_weight, pair_cap, with_depth))(cameras)
+    """Packed diagonals (c, N, 8) of a fixed-size chunk of stacked views, one after the other.
+
+    ``lax.map``, not ``vmap``: a vmapped traversal runs every view to the longest list and batches the
+    per-slot scatter, measured 5x slower per view on CPU.
+    """
+    return jax.lax.map(lambda c: _view_hessian(gaussians, c, depth_weight, pair_cap, with_depth), cameras)
 
 
 @jax.jit

@@ -128,7 +128,7 @@ def train_state(
 def _entropy_image(gaussians: Gaussians, camera: Camera, keep, pair_cap: int):
     """Ray entropy of the normalized weights of the ``keep``-weighted Gaussians, (h, w)."""
     proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=fisher.FINE_TILE)
     acc, _, ent = forward_traversal(proj, keep[:, None], bins, entropy=True)
     s, e = acc[0], ent[0]  # sum w, sum w log w
     ok = s > 0
@@ -140,7 +140,7 @@ def _entropy_image(gaussians: Gaussians, camera: Camera, keep, pair_cap: int):
 
 @functools.partial(jax.jit, static_argnames=("pair_cap",))
 def _entropy_chunk(gaussians, cameras, keep, pair_cap):
-    return jax.vmap(lambda c: _entropy_image(gaussians, c, keep, pair_cap))(cameras)
+    return jax.lax.map(lambda c: _entropy_image(gaussians, c, keep, pair_cap), cameras)
 
 
 def _keep(gaussians: Gaussians, mask) -> Float[Array, " n"]:

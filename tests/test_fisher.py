@@ -107,7 +107,7 @@ def _by_hand_eig(g, cam, h_train, lam, keep=None):
 
 # ---------------------------------------------------------------------------------- tests
 @pytest.mark.parametrize(
-    ("width", "height", "depth_weight"), [(32, 32, 0.0), (40, 24, 2.0)]
+    ("width", "height", "depth_weight"), [(32, 32, 0.0), (36, 20, 2.0)]  # 36 x 20: partial tiles
 )
 def test_view_fisher_diagonal_matches_dense_jacobian(width, height, depth_weight):
     g = _scene(seed=width + height)

@@ -1,0 +1,108 @@
+"""Fisher diagonal and EIG scoring benchmark (issue 5): N = 5e4 synthetic volume, 256 x 256, float32.
+
+    .venv/bin/python benchmarks/bench_fisher.py [--n 50000] [--candidates 250] [--chunks 1,2,4,8]
+        [--scales 0.5,0.25] [--repeats 3]
+
+Reports one view's diagonal as a ratio to one forward render in the same run, the time to score
+the candidates after compilation for each chunk size, peak RSS, and the Spearman rank correlation
+of lower-resolution scores with full-resolution ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.stats import spearmanr
+
+from raem_jax import fisher
+from raem_jax.camera import Camera, look_at, stack_cameras
+from raem_jax.gaussians import Gaussians
+from raem_jax.render import pair_capacity, render
+
+
+def synthetic_volume(n: int, seed: int = 0) -> Gaussians:
+    """The renderer benchmark's volume: x, y ~ U[-1.5, 1.5], z ~ U[2, 5], sigma ~ U[0.01, 0.05]."""
+    rng = np.random.default_rng(seed)
+    means = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), rng.uniform(2, 5, n)], -1)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return Gaussians(
+        f32(means), f32(np.log(rng.uniform(0.01, 0.05, n))), f32(rng.normal(0, 1.5, n)), f32(rng.uniform(0, 1, (n, 3)))
+    )
+
+
+def candidates(k: int, seed: int = 1) -> list[Camera]:
+    """Cameras around the origin looking into the volume from varied positions and directions."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(k):
+        eye = rng.uniform([-0.8, -0.8, -0.5], [0.8, 0.8, 0.8])
+        target = np.array([rng.uniform(-1.2, 1.2), rng.uniform(-1.2, 1.2), 3.5])
+        out.append(look_at(eye, target, (0.0, -1.0, 0.0), width=256, height=256, fov_deg=90.0))
+    return out
+
+
+def best_time(fn, repeats: int) -> tuple[float, float]:
+    """(first call incl. compilation, best of ``repeats`` later calls), seconds."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return first, min(times)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=50_000)
+    ap.add_argument("--candidates", type=int, default=250)
+    ap.add_argument("--chunks", default="1,4")
+    ap.add_argument("--scales", default="0.5,0.25")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+
+    g = synthetic_volume(args.n)
+    cam = Camera(128.0, 128.0, 128.0, 128.0, 256, 256, np.eye(4, dtype=np.float32))
+    cam = fisher.canonical_camera(cam, jnp.float32)
+    cap = pair_capacity(g, cam)
+    print(f"N = {args.n}, 256 x 256, float32, {jax.devices()[0].platform}, pair capacity {cap}")
+
+    r_first, r_best = best_time(lambda: render(g, cam, pair_capacity=cap).rgb, args.repeats)
+    f_first, f_best = best_time(lambda: fisher.view_fisher_diagonal(g, cam, pair_capacity=cap).means, args.repeats)
+    print(f"forward render      : {r_best * 1e3:8.1f} ms   (first call {r_first:.1f} s)")
+    print(f"view Fisher diagonal: {f_best * 1e3:8.1f} ms   (first call {f_first:.1f} s)   ratio {f_best / r_best:.2f}x")
+
+    cands = stack_cameras(candidates(args.candidates))
+    h_train = fisher.accumulate(g, [cam], chunk=1)
+    cap_all = pair_capacity(g, cands)
+    print(f"{args.candidates} candidates, pair capacity {cap_all}")
+    full = None
+    for chunk in [int(c) for c in args.chunks.split(",")]:
+        score = lambda: fisher.eig_scores(g, cands, h_train, chunk=chunk, pair_capacity=cap_all)  # noqa: E731
+        first, best = best_time(score, 1)
+        full = np.asarray(score())
+        print(f"score {args.candidates} candidates, chunk {chunk}: {best:7.2f} s   (first call incl. compile {first:.1f} s)")
+    for scale in [float(s) for s in args.scales.split(",") if s]:
+        small = cands.scaled(scale)
+        cap_s = pair_capacity(g, small)
+        chunk = int(args.chunks.split(",")[-1])
+        score = lambda: fisher.eig_scores(g, small, h_train, chunk=chunk, pair_capacity=cap_s)  # noqa: E731
+        first, best = best_time(score, 1)
+        rho = spearmanr(full, np.asarray(score())).statistic
+        top = int(np.argmax(full)) == int(np.argmax(np.asarray(score())))
+        print(
+            f"scale {scale:4.2f} ({small.width} x {small.height}): {best:7.2f} s   Spearman rho {rho:.4f}   "
+            f"same best view: {top}"
+        )
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
