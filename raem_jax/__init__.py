@@ -6,13 +6,15 @@ re-exported here. ``raem_jax.render`` is the function; its module is ``raem_jax.
 ``sys.modules`` (``from raem_jax.render import bin_tiles`` works as usual).
 """
 
-from . import camera, frames, gaussians, groundtruth, mapping, metrics, ply, risk, scenes
+from . import camera, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, risk, scenes
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
+from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
 from .frames import Frame, read_frames, write_frames
 from .gaussians import MIN_CAPACITY, Gaussians, bucket_capacity
 from .groundtruth import RGBDRenderer, free_space, sample_candidate_cameras, surface_distance
 from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
+from .policies import POLICIES, PolicyConfig, Selection, TrainState, select, train_state
 from .render import RenderOutput, pair_capacity, render, render_features
 from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
 from .scenes import Scene, load_scene
@@ -20,12 +22,15 @@ from .scenes import Scene, load_scene
 __all__ = [
     # modules
     "camera",
+    "config",
+    "fisher",
     "frames",
     "gaussians",
     "groundtruth",
     "metrics",
     "mapping",
     "ply",
+    "policies",
     "risk",
     "scenes",
     # cameras and scenes
@@ -64,4 +69,15 @@ __all__ = [
     "closest_distance",
     "path_w2",
     "w2_normal",
+    # Fisher information and next-best view
+    "view_fisher_diagonal",
+    "accumulate",
+    "eig_scores",
+    "uncertainty_image",
+    "POLICIES",
+    "PolicyConfig",
+    "Selection",
+    "TrainState",
+    "select",
+    "train_state",
 ]

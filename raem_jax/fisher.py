@@ -46,11 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-try:  # the tile side of complete renders (8 x 8 tiles), as render() bins them
-    from .render import FINE_TILE
-except ImportError:  # pragma: no cover - older renderer
-    from .render import TILE as FINE_TILE
 from .render import (
+    FINE_TILE,
     SlotContext,
     TileBins,
     bin_tiles,
