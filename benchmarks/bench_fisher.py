@@ -19,20 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import spearmanr
 
+from common import synthetic_volume  # the renderer benchmark's volume (benchmarks/ is on sys.path)
+
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
-from raem_jax.gaussians import Gaussians
 from raem_jax.render import pair_capacity, render
-
-
-def synthetic_volume(n: int, seed: int = 0) -> Gaussians:
-    """The renderer benchmark's volume: x, y ~ U[-1.5, 1.5], z ~ U[2, 5], sigma ~ U[0.01, 0.05]."""
-    rng = np.random.default_rng(seed)
-    means = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), rng.uniform(2, 5, n)], -1)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    return Gaussians(
-        f32(means), f32(np.log(rng.uniform(0.01, 0.05, n))), f32(rng.normal(0, 1.5, n)), f32(rng.uniform(0, 1, (n, 3)))
-    )
 
 
 def candidates(k: int, seed: int = 1) -> list[Camera]:

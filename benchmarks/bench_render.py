@@ -79,7 +79,7 @@ def run_peer(name: str, path: str, n: int, repeats: int) -> dict:
     return {
         "case": f"peer {name}",
         "n": n,
-        "cap": None,
+        "cap": "its own" if name == "splax" else "complete",
         "fwd_ms": 1e3 * best_time(peer, g, cam, repeats=repeats),
         "fwdbwd_ms": float("nan"),
         "compile_s": compile_s,
@@ -138,9 +138,11 @@ def main(argv=None) -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         cap = "complete" if r["cap"] is None else str(r["cap"])
+        nan = lambda x, fmt: "-" if x != x else format(x, fmt)  # noqa: E731
         print(
-            f"| {r['case']} | {r['n']:,} | {cap} | {r['fwd_ms']:.1f} | {r['fwdbwd_ms']:.1f} | "
-            f"{r['compile_s']:.1f} / {r['grad_compile_s']:.1f} | {100 * r['overflow']:.1f} % | {r['rgb_err']:.2e} | {r['rss_mb']:.0f} |"
+            f"| {r['case']} | {r['n']:,} | {cap} | {r['fwd_ms']:.1f} | {nan(r['fwdbwd_ms'], '.1f')} | "
+            f"{r['compile_s']:.1f} / {nan(r['grad_compile_s'], '.1f')} | {nan(100 * r['overflow'], '.1f')} % | "
+            f"{r['rgb_err']:.2e} | {r['rss_mb']:.0f} |"
         )
 
 

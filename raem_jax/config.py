@@ -3,7 +3,8 @@
 Any frozen dataclass is a config: :func:`load_config` builds it (nested dataclasses from TOML
 tables) and rejects unknown keys, missing required keys and values of the wrong type with a
 ``ValueError`` that names the key; :func:`dump_config` writes the resolved config back as TOML,
-so a run directory records exactly what ran. The stage configs that exist so far live here.
+so a run directory records exactly what ran. Each stage keeps its own config dataclass beside its
+code (e.g. :class:`raem_jax.policies.PolicyConfig`); an experiment config nests them.
 """
 
 from __future__ import annotations
@@ -18,57 +19,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["CameraConfig", "RiskConfig", "dump_config", "load_config", "ConfigError"]
+__all__ = ["ConfigError", "dump_config", "load_config"]
 
 T = TypeVar("T")
 
 
 class ConfigError(ValueError):
     """A config that cannot be loaded: unknown key, missing key, wrong type or bad value."""
-
-
-@dataclasses.dataclass(frozen=True)
-class CameraConfig:
-    """Captured views (SPEC 2): image size in pixels, horizontal field of view, clip range (m)."""
-
-    width: int = 256
-    height: int = 256
-    fov_deg: float = 90.0
-    near: float = 0.01
-    far: float = 100.0
-
-    def __post_init__(self):
-        if self.width < 1 or self.height < 1:
-            raise ConfigError(f"camera: width and height must be positive, got {self.width} x {self.height}")
-        if not 0.0 < self.fov_deg < 180.0:
-            raise ConfigError(f"camera.fov_deg must be in (0, 180), got {self.fov_deg}")
-        if not 0.0 < self.near < self.far:
-            raise ConfigError(f"camera: need 0 < near < far, got near={self.near}, far={self.far}")
-
-
-@dataclasses.dataclass(frozen=True)
-class RiskConfig:
-    """Risk assessment and RaEM (SPEC 6, 7): AV@R level, masking radius, obstacle rules."""
-
-    eps: float = 0.1
-    beta1: float = 0.2
-    beta2: float = 1.0
-    levelset_cutoff: float = 0.5
-    floor_margin: float = 0.05
-    exclude_floor: bool = True
-    robot_radius: float = 0.0
-    min_opacity: float = 0.0
-    segment_samples: int = 0
-
-    def __post_init__(self):
-        if not 0.0 < self.eps < 1.0:
-            raise ConfigError(f"risk.eps must be in (0, 1), got {self.eps}")
-        for name in ("beta1", "levelset_cutoff"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"risk.{name} must be positive, got {getattr(self, name)}")
-        for name in ("beta2", "floor_margin", "robot_radius", "min_opacity", "segment_samples"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"risk.{name} must be non-negative, got {getattr(self, name)}")
 
 
 def _type_name(tp) -> str:

@@ -338,16 +338,22 @@ def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args) -> list:
     return outs
 
 
-def _inverse_weights(gaussians: Gaussians, h_train: Gaussians, lam, mask) -> Float[Array, "n 8"]:
-    """``1 / (H_train_j + lambda)`` per packed parameter, zero for inactive or unmasked Gaussians."""
-    if not isinstance(h_train, Gaussians) or h_train.means.shape != gaussians.means.shape:
-        raise ValueError(f"eig: h_train must be a Gaussians-shaped pytree of capacity {gaussians.capacity}")
+def kept_gaussians(gaussians: Gaussians, mask, *, fn: str = "eig") -> Float[Array, " n"]:
+    """Float 0/1 weight of the Gaussians a score sums over: active and, if given, in ``mask`` (N,)."""
     keep = gaussians.mask
     if mask is not None:
         mask = jnp.asarray(mask)
         if mask.shape != (gaussians.capacity,):
-            raise ValueError(f"eig: mask must have shape ({gaussians.capacity},), got {mask.shape}")
+            raise ValueError(f"{fn}: mask must have shape ({gaussians.capacity},), got {mask.shape}")
         keep = keep * mask.astype(gaussians.dtype)
+    return keep
+
+
+def _inverse_weights(gaussians: Gaussians, h_train: Gaussians, lam, mask) -> Float[Array, "n 8"]:
+    """``1 / (H_train_j + lambda)`` per packed parameter, zero for inactive or unmasked Gaussians."""
+    if not isinstance(h_train, Gaussians) or h_train.means.shape != gaussians.means.shape:
+        raise ValueError(f"eig: h_train must be a Gaussians-shaped pytree of capacity {gaussians.capacity}")
+    keep = kept_gaussians(gaussians, mask)
     inv = 1.0 / (pack_parameters(h_train).astype(gaussians.dtype) + lam)
     return inv * keep[:, None]
 

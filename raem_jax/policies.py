@@ -143,16 +143,6 @@ def _entropy_chunk(gaussians, cameras, keep, pair_cap):
     return jax.lax.map(lambda c: _entropy_image(gaussians, c, keep, pair_cap), cameras)
 
 
-def _keep(gaussians: Gaussians, mask) -> Float[Array, " n"]:
-    keep = gaussians.mask
-    if mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != (gaussians.capacity,):
-            raise ValueError(f"ray entropy: mask must have shape ({gaussians.capacity},), got {mask.shape}")
-        keep = keep * mask.astype(keep.dtype)
-    return keep
-
-
 def ray_entropy_image(
     gaussians: Gaussians,
     camera: Camera,
@@ -169,7 +159,7 @@ def ray_entropy_image(
         raise ValueError("ray_entropy_image: expected one unbatched Camera")
     cams = fisher.as_stacked("ray_entropy_image", camera, gaussians.dtype)
     cap = fisher._resolve_pair_capacity("ray_entropy_image", gaussians, cams, pair_capacity)
-    return _entropy_chunk(gaussians, cams, _keep(gaussians, mask), cap)[0]
+    return _entropy_chunk(gaussians, cams, fisher.kept_gaussians(gaussians, mask, fn="ray entropy"), cap)[0]
 
 
 def ray_entropy_scores(
@@ -187,7 +177,7 @@ def ray_entropy_scores(
         cams = cams.scaled(scale)
     cams = fisher.canonical_camera(cams, gaussians.dtype)
     cap = fisher._resolve_pair_capacity("ray_entropy_scores", gaussians, cams, pair_capacity)
-    keep = _keep(gaussians, mask)
+    keep = fisher.kept_gaussians(gaussians, mask, fn="ray entropy")
     parts = fisher.map_chunks(lambda c, _: jnp.sum(_entropy_chunk(gaussians, c, keep, cap), (1, 2)), cams, chunk)
     return jnp.concatenate(parts)[: cams.batch_shape[0]]
 

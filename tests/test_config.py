@@ -4,7 +4,20 @@ import dataclasses
 
 import pytest
 
-from raem_jax.config import CameraConfig, ConfigError, RiskConfig, dump_config, load_config
+from raem_jax.config import ConfigError, dump_config, load_config
+from raem_jax.policies import PolicyConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    width: int = 256
+    height: int = 256
+    near: float = 0.01
+    far: float = 100.0
+
+    def __post_init__(self):
+        if not 0.0 < self.near < self.far:
+            raise ValueError(f"camera: need 0 < near < far, got near={self.near}, far={self.far}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -16,24 +29,25 @@ class Inner:
 @dataclasses.dataclass(frozen=True)
 class Outer:
     seed: int
-    risk: RiskConfig = RiskConfig()
+    risk: PolicyConfig = PolicyConfig()
     camera: CameraConfig = CameraConfig()
     inner: Inner = Inner()
     tag: str | None = None
+    verbose: bool = False
 
 
 def test_defaults_and_round_trip(tmp_path):
-    cfg = Outer(seed=3, risk=RiskConfig(eps=0.05, beta1=2.0), inner=Inner(radii=(1.0, 0.5, 0.1)), tag="x")
+    cfg = Outer(seed=3, risk=PolicyConfig(eps=0.05, beta1=2.0, floor_height=0.5), inner=Inner(radii=(1.0, 0.5, 0.1)), tag="x")
     path = tmp_path / "run.toml"
     path.write_text(dump_config(cfg))
     assert load_config(Outer, path) == cfg
     assert load_config(Outer, dump_config(cfg)) == cfg
-    assert load_config(RiskConfig) == RiskConfig()
+    assert load_config(PolicyConfig) == PolicyConfig()
 
 
 def test_section_and_mapping():
     text = "[risk]\neps = 0.2\nbeta1 = 1\n"
-    assert load_config(RiskConfig, text, section="risk") == RiskConfig(eps=0.2, beta1=1.0)
+    assert load_config(PolicyConfig, text, section="risk") == PolicyConfig(eps=0.2, beta1=1.0)
     assert load_config(CameraConfig, {"width": 64, "height": 48}).height == 48
 
 
@@ -45,8 +59,10 @@ def test_section_and_mapping():
         ("seed = 1.5\n", "seed: expected an integer"),
         ("seed = true\n", "seed: expected an integer"),
         ("seed = 1\n[risk]\neps = 'a'\n", "risk.eps: expected a number"),
-        ("seed = 1\n[risk]\neps = 1.5\n", r"risk.eps must be in \(0, 1\)"),
-        ("seed = 1\n[risk]\nexclude_floor = 1\n", "risk.exclude_floor: expected true or false"),
+        ("seed = 1\n[risk]\neps = 1.5\n", r"risk: PolicyConfig: eps must lie in \(0, 1\)"),
+        ("seed = 1\n[risk]\nfloor_height = 'low'\n", "risk.floor_height: 'low' matches none of float"),
+        ("seed = 1\n[flags]\nverbose = 1\n", "unknown key 'flags'"),
+        ("seed = 1\nverbose = 1\n", "verbose: expected true or false"),
         ("seed = 1\n[inner]\nradii = 3\n", "inner.radii: expected a list"),
         ("seed = 1\n[inner]\nradii = [1, 'b']\n", r"inner.radii\[1\]: expected a number"),
         ("seed = 1\nrisk = 3\n", "risk: expected a table"),
@@ -64,6 +80,6 @@ def test_missing_file_and_section(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(Outer, tmp_path / "nope.toml")
     with pytest.raises(ConfigError, match=r"no \[risk\] table"):
-        load_config(RiskConfig, "x = 1\n", section="risk")
+        load_config(PolicyConfig, "x = 1\n", section="risk")
     with pytest.raises(TypeError):
         load_config(dict, {})
