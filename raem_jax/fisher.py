@@ -49,7 +49,6 @@ from jaxtyping import Array, Bool, Float
 from .render import (
     FINE_TILE,
     SlotContext,
-    TileBins,
     bin_tiles,
     forward_traversal,
     pair_capacity as _pair_capacity,
@@ -129,30 +128,6 @@ def _moment_layout(depth_weight):
     return idx, scale
 
 
-def _tile_layout(bins: TileBins) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel column and row (t, tile^2) of every tile pixel: tiles row-major, pixels row-major inside."""
-    tile = bins.tile
-    iy, ix = np.divmod(np.arange(tile * tile), tile)
-    ty, tx = np.divmod(np.arange(bins.tiles_x * bins.tiles_y), bins.tiles_x)
-    return tx[:, None] * tile + ix[None, :], ty[:, None] * tile + iy[None, :]
-
-
-def inside_image(bins: TileBins, width: int, height: int) -> np.ndarray | None:
-    """(t, tile^2) 0/1 mask of the tile pixels inside the image, or None when the tiles cover it exactly."""
-    if bins.tiles_x * bins.tile == width and bins.tiles_y * bins.tile == height:
-        return None
-    px, py = _tile_layout(bins)
-    return ((px < width) & (py < height)).astype(np.float64)
-
-
-def tiles_to_image(x: Float[Array, "t p"], bins: TileBins, width: int, height: int) -> Float[Array, "h w"]:
-    """A tile-major pixel array (t, tile^2) as an (h, w) image."""
-    px, py = _tile_layout(bins)
-    keep = (px < width) & (py < height)
-    image = jnp.zeros((height, width), x.dtype)
-    return image.at[py[keep], px[keep]].set(x[keep])
-
-
 def _moment_slot_fn(n_feat: int, depth_weight):
     """The reverse-traversal reduction: 27 pixel sums of second moments per slot.
 
@@ -160,21 +135,17 @@ def _moment_slot_fn(n_feat: int, depth_weight):
     Gaussian falloff (0 where alpha is clamped or not composited), so the pixel sums are taken over
     the basis ``(dx, dy, d^2, 1)`` and the per-slot constants applied after the reduction.
     ``d out_k / d alpha`` needs no masking: it only enters multiplied by ``G`` or ``w``, both 0
-    where the slot is not composited. The carry holds the features composited behind the slot and
-    the 0/1 mask of the pixels inside the image (None when the tiles cover it exactly), per pixel
-    so that it follows the traversal's tile order.
+    where the slot is not composited (nor outside the image, in a partial tile). The carry holds
+    the features composited behind the slot.
     """
 
-    def slot_fn(ctx: SlotContext, carry):
-        after, inside = carry
+    def slot_fn(ctx: SlotContext, after):
         s = ctx.slot
         vals = s.features  # (F, t): r, g, b[, z]
         inv_om = 1.0 / ctx.one_minus
         a = [vals[k][:, None] * ctx.trans - after[k] * inv_om for k in range(n_feat)]  # d out_k / d alpha
         w = ctx.weight
         g = ctx.dalpha_dtheta[3]
-        if inside is not None:
-            g, w = g * inside, w * inside
         dx, dy = s.dx, s.dy
         d2 = dx * dx + dy * dy
         a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
@@ -205,7 +176,7 @@ def _moment_slot_fn(n_feat: int, depth_weight):
             rows += [jnp.zeros_like(o)] * 4
         rows.append(jnp.sum(w * w, 1))
         after = tuple(after[k] + ctx.weight * vals[k][:, None] for k in range(n_feat))
-        return jnp.stack(rows, -1), (after, inside)
+        return jnp.stack(rows, -1), after
 
     return slot_fn
 
@@ -230,11 +201,9 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     feats = jnp.concatenate(feats, -1)
     n_feat = feats.shape[1]
     _, trav, _ = forward_traversal(proj, feats, bins)
-    inside = inside_image(bins, camera.width, camera.height)
-    inside = None if inside is None else jnp.asarray(inside, dtype)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), (after0, inside), _N_MOMENTS)
+    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, _N_MOMENTS)
     idx, scale = _moment_layout(dw)
     rows = jnp.concatenate([rows, jnp.zeros_like(rows[:, :1])], -1)
     moments = rows[:, idx] * scale.astype(dtype)  # (N, 8, 8)

@@ -34,11 +34,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from . import fisher
-from .render import (
-    bin_tiles,
-    forward_traversal,
-    project,
-)
+from .render import FINE_TILE, bin_tiles, forward_traversal, project, tiles_to_image
 from . import risk
 from .camera import Camera
 from .gaussians import Gaussians
@@ -128,14 +124,14 @@ def train_state(
 def _entropy_image(gaussians: Gaussians, camera: Camera, keep, pair_cap: int):
     """Ray entropy of the normalized weights of the ``keep``-weighted Gaussians, (h, w)."""
     proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=fisher.FINE_TILE)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
     acc, _, ent = forward_traversal(proj, keep[:, None], bins, entropy=True)
     s, e = acc[0], ent[0]  # sum w, sum w log w
     ok = s > 0
     s_safe = jnp.where(ok, s, 1.0)
     h = jnp.where(ok, jnp.log(s_safe) - e / s_safe, 0.0)  # -sum (w/s) log(w/s)
     h = jnp.maximum(h, 0.0)
-    return fisher.tiles_to_image(h, bins, camera.width, camera.height)
+    return tiles_to_image(h, bins, camera.width, camera.height)
 
 
 @functools.partial(jax.jit, static_argnames=("pair_cap",))

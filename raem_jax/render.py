@@ -57,6 +57,7 @@ __all__ = [
     "render",
     "render_features",
     "reverse_traversal",
+    "tiles_to_image",
 ]
 
 #: Opacity cap of one contribution.
@@ -290,8 +291,8 @@ def _pixel_grid(bins: "TileBins", dtype) -> tuple[Array, Array]:
     return jnp.asarray(px, dtype), jnp.asarray(py, dtype)
 
 
-def _tiles_to_image(x: Array, bins: "TileBins", width: int, height: int) -> Array:
-    """(t, tile^2, ...) tile-major pixels to an (h, w, ...) image."""
+def tiles_to_image(x: Array, bins: "TileBins", width: int, height: int) -> Array:
+    """(t, tile^2, ...) tile-major pixels (the traversals' layout) to an (h, w, ...) image."""
     rest, tile = x.shape[2:], bins.tile
     x = x.reshape((bins.tiles_y, bins.tiles_x, tile, tile) + rest)
     x = jnp.moveaxis(x, 2, 1).reshape((bins.tiles_y * tile, bins.tiles_x * tile) + rest)
@@ -460,9 +461,9 @@ class SlotContext(eqx.Module):
     ``contrib`` marks pixels where the slot's splat was composited, ``trans`` is the transmittance
     before it, ``weight = alpha T`` its compositing weight and ``dalpha_dtheta`` the derivatives
     ``d alpha / d (u, v, r, o)`` (zero where alpha is clamped at 0.99). With ``after_f`` the sum of
-    ``w_k f_k`` over the slots behind this one (a carry of ``slot_fn``, see :meth:`d_alpha`),
+    ``w_k f_k`` over the slots behind this one (a carry of ``slot_fn``),
     ``d out_f / d alpha = f T - after_f / (1 - alpha)``. Pixels of a partial tile that lie outside
-    the image are never ``contrib``.
+    the image are never ``contrib``, so their ``weight`` and ``dalpha_dtheta`` are 0.
     """
 
     slot: _Slot
@@ -471,11 +472,6 @@ class SlotContext(eqx.Module):
     one_minus: Float[Array, "t q"]  # 1 - alpha where composited, else 1
     weight: Float[Array, "t q"]
     dalpha_dtheta: tuple[Float[Array, "t q"], ...]
-
-    def d_alpha(self, value: Float[Array, " t"], after: Float[Array, "t q"]) -> Float[Array, "t q"]:
-        """``d out / d alpha`` at every pixel for an output composited from per-splat ``value``."""
-        d = value[:, None] * self.trans - after / self.one_minus
-        return jnp.where(self.contrib, d, 0.0)
 
 
 def reverse_traversal(
@@ -604,7 +600,7 @@ def composite(
         jax.tree.map(jax.lax.stop_gradient, bins),
     )
     acc = _composite(proj.uv, proj.radius, proj.opacity, features, static_arrays, tile_capacity)
-    return _tiles_to_image(jnp.moveaxis(acc, 0, -1), bins, width, height)
+    return tiles_to_image(jnp.moveaxis(acc, 0, -1), bins, width, height)
 
 
 def _overflow(bins: TileBins, tile_capacity: int | None) -> Int[Array, ""]:
@@ -625,11 +621,11 @@ def _is_traced(*trees) -> bool:
 def _resolve_capacity(gaussians, camera, pair_cap):
     if pair_cap is not None:
         return int(pair_cap)
-    if _is_traced(gaussians, camera) or camera.batch_shape:
+    if _is_traced(gaussians, camera):
         # Inside a caller's jit/vmap the list lengths are unknown: a generous default; any
         # truncation shows in ``overflow``. Pass ``pair_capacity(...)`` to be exact.
         return _bucket(8 * gaussians.capacity)
-    return pair_capacity(gaussians, camera)
+    return pair_capacity(gaussians, camera)  # exact, the maximum over a stacked camera's views
 
 
 @functools.partial(jax.jit, static_argnames=("tile_capacity", "pair_cap"))
@@ -667,8 +663,9 @@ def render(
     Complete by default: every tile's list is composited until its pixels end. ``tile_capacity``
     caps the list length (for speed studies); ``overflow`` counts the tiles it truncated. A stacked
     camera renders a batch (vmap). ``pair_capacity`` fixes the static size of the tile lists; it is
-    computed exactly when called eagerly, and must be given (from :func:`pair_capacity`) to stay
-    complete inside a caller's ``jit``/``vmap``, where a generous default is used otherwise.
+    computed exactly when called eagerly (for a batch, the largest view's), and must be given
+    (from :func:`pair_capacity`) to stay complete inside a caller's ``jit``/``vmap``, where a
+    generous default (8 pairs per Gaussian slot) is used otherwise.
     """
     _check_render_args(gaussians, camera, tile_capacity)
     cap = _resolve_capacity(gaussians, camera, pair_capacity)
