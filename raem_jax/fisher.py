@@ -142,7 +142,7 @@ def _moment_slot_fn(n_feat: int, depth_weight):
     def slot_fn(ctx: SlotContext, after):
         s = ctx.slot
         vals = s.features  # (F, t): r, g, b[, z]
-        inv_om = 1.0 / ctx.one_minus
+        inv_om = ctx.inv_one_minus
         a = [vals[k][:, None] * ctx.trans - after[k] * inv_om for k in range(n_feat)]  # d out_k / d alpha
         w = ctx.weight
         g = ctx.dalpha_dtheta[3]

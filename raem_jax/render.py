@@ -69,7 +69,7 @@ TRANSMITTANCE_MIN = 1e-4
 #: Tile side in pixels.
 TILE = 16
 #: Slots composited per iteration of the traversal loop (unrolled inside it).
-CHUNK = 8
+CHUNK = 16
 #: Tile side of the complete (uncapped) renders: lists of smaller tiles hold fewer splats per pixel,
 #: and complete renders do not depend on the tiling (the 16 x 16 tiles define only truncation).
 FINE_TILE = 8
@@ -181,7 +181,7 @@ def _bucket(n: int) -> int:
     return max(MIN_PAIR_CAPACITY, 1 << max(int(n) - 1, 0).bit_length())
 
 
-@functools.partial(jax.jit, static_argnames=())
+@jax.jit
 def _max_pairs(gaussians: Gaussians, cameras: Camera) -> Int[Array, ""]:
     def one(cam):
         proj = project(gaussians, cam)
@@ -469,7 +469,7 @@ class SlotContext(eqx.Module):
     slot: _Slot
     contrib: Bool[Array, "t q"]
     trans: Float[Array, "t q"]
-    one_minus: Float[Array, "t q"]  # 1 - alpha where composited, else 1
+    inv_one_minus: Float[Array, "t q"]  # 1 / (1 - alpha) where composited, else 1
     weight: Float[Array, "t q"]
     dalpha_dtheta: tuple[Float[Array, "t q"], ...]
 
@@ -506,19 +506,21 @@ def reverse_traversal(
             trans, carry = state
             s = _slot(j, row, length, px, py, gid)
             contrib = (j < end) & (s.alpha >= ALPHA_MIN) & inside
-            one_minus = jnp.where(contrib, 1.0 - s.alpha, 1.0)
-            t_before = trans / one_minus
+            inv_one_minus = 1.0 / jnp.where(contrib, 1.0 - s.alpha, 1.0)
+            t_before = trans * inv_one_minus
             weight = jnp.where(contrib, s.alpha * t_before, 0.0)
             unclamped = contrib & (s.opacity[:, None] * s.gauss < ALPHA_MAX)
             a = jnp.where(unclamped, s.alpha, 0.0)  # d alpha / d log-gauss
-            inv_r2 = (1.0 / (s.radius * s.radius))[:, None]
+            inv_r2 = 1.0 / (s.radius * s.radius)
+            inv_r3 = (inv_r2 / s.radius)[:, None]
+            inv_r2 = inv_r2[:, None]
             dalpha_dtheta = (
                 a * s.dx * inv_r2,
                 a * s.dy * inv_r2,
-                a * (s.dx * s.dx + s.dy * s.dy) * inv_r2 / s.radius[:, None],
+                a * (s.dx * s.dx + s.dy * s.dy) * inv_r3,
                 jnp.where(unclamped, s.gauss, 0.0),
             )
-            ctx = SlotContext(s, contrib, t_before, one_minus, weight, dalpha_dtheta)
+            ctx = SlotContext(s, contrib, t_before, inv_one_minus, weight, dalpha_dtheta)
             rows, carry = slot_fn(ctx, carry)
             rows = jnp.where(s.in_list[:, None], rows, 0.0)
             return (jnp.where(contrib, t_before, trans), carry), rows
@@ -570,7 +572,7 @@ def _composite_bwd(tile_capacity, res, g_acc):
         g_after, g = carry
         f_i = ctx.slot.features
         g_value = sum(gf * f_i[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
-        g_alpha = jnp.where(ctx.contrib, g_value * ctx.trans - g_after / ctx.one_minus, 0.0)
+        g_alpha = jnp.where(ctx.contrib, g_value * ctx.trans - g_after * ctx.inv_one_minus, 0.0)
         g_theta = [jnp.sum(g_alpha * d, 1) for d in ctx.dalpha_dtheta]
         g_feat = [jnp.sum(ctx.weight * gf, 1) for gf in g]
         return jnp.stack(g_theta + g_feat, -1), (g_after + ctx.weight * g_value, g)
