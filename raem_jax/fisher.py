@@ -128,6 +128,10 @@ def _moment_layout(depth_weight):
     return idx, scale
 
 
+#: Slots per chunk of the moment pass (its slot function is heavier than the VJP's; measured).
+REVERSE_CHUNK = 8
+
+
 def _moment_slot_fn(n_feat: int, depth_weight):
     """The reverse-traversal reduction: 27 pixel sums of second moments per slot.
 
@@ -203,7 +207,7 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     _, trav, _ = forward_traversal(proj, feats, bins)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, _N_MOMENTS)
+    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, _N_MOMENTS, chunk=REVERSE_CHUNK)
     idx, scale = _moment_layout(dw)
     rows = jnp.concatenate([rows, jnp.zeros_like(rows[:, :1])], -1)
     moments = rows[:, idx] * scale.astype(dtype)  # (N, 8, 8)

@@ -320,9 +320,9 @@ def _pair_table(proj: ProjectedGaussians, features, bins: TileBins):
     return per_splat[bins.gaussian]
 
 
-def _chunk_rows(table, start, j0):
-    """Rows of list slots ``j0 .. j0 + CHUNK - 1`` of every tile: (t, CHUNK, k) and the pair indices."""
-    idx = jnp.clip(start[:, None] + j0 + jnp.arange(CHUNK, dtype=jnp.int32), 0, table.shape[0] - 1)
+def _chunk_rows(table, start, j0, chunk: int):
+    """Rows of list slots ``j0 .. j0 + chunk - 1`` of every tile: (t, chunk, k) and the pair indices."""
+    idx = jnp.clip(start[:, None] + j0 + jnp.arange(chunk, dtype=jnp.int32), 0, table.shape[0] - 1)
     return table[idx], idx
 
 
@@ -429,7 +429,7 @@ def forward_traversal(
 
         def chunk(carry):
             j0, state = carry
-            rows, _ = _chunk_rows(table, start, j0)
+            rows, _ = _chunk_rows(table, start, j0, CHUNK)
             for c in range(CHUNK):
                 state = step(j0 + c, rows[:, c], state)
             return j0 + CHUNK, state
@@ -482,6 +482,8 @@ def reverse_traversal(
     slot_fn: Callable,
     carry_init,
     n_out: int,
+    *,
+    chunk: int = CHUNK,
 ) -> Float[Array, "n k"]:
     """Back-to-front pass over the composited slots, reducing every slot over its pixels.
 
@@ -491,7 +493,8 @@ def reverse_traversal(
     VJP, a Fisher second moment, ...). ``carry_init`` is a pytree of per-pixel ``(t, tile^2)``
     arrays in tile order (e.g. the features composited behind the slot, or per-pixel constants
     such as a cotangent, returned unchanged): tiles run in blocks, so ``slot_fn`` sees them, and
-    ``ctx``, for the tiles of one block at a time.
+    ``ctx``, for the tiles of one block at a time. ``chunk`` slots are gathered and unrolled per
+    loop iteration (a heavy ``slot_fn`` may prefer fewer).
     """
     dtype = features.dtype
     n = features.shape[0]
@@ -500,7 +503,7 @@ def reverse_traversal(
 
     def run_block(out, block):
         start, length, px, py, inside, end, trans, carry = block
-        n_chunks = -(-jnp.max(end) // CHUNK)
+        n_chunks = -(-jnp.max(end) // chunk)
 
         def step(j, row, gid, state):
             trans, carry = state
@@ -527,11 +530,11 @@ def reverse_traversal(
 
         def body(loop):
             k, state, out = loop
-            j0 = (n_chunks - 1 - k) * CHUNK  # chunks from the back, slots within it backwards
-            rows, idx = _chunk_rows(table, start, j0)
+            j0 = (n_chunks - 1 - k) * chunk  # chunks from the back, slots within it backwards
+            rows, idx = _chunk_rows(table, start, j0, chunk)
             gids = bins.gaussian[idx]
-            results = [None] * CHUNK
-            for c in reversed(range(CHUNK)):
+            results = [None] * chunk
+            for c in reversed(range(chunk)):
                 state, results[c] = step(j0 + c, rows[:, c], gids[:, c], state)
             return k + 1, state, out.at[gids].add(jnp.stack(results, 1))
 
