@@ -128,7 +128,9 @@ def _moment_layout(depth_weight):
     return idx, scale
 
 
-#: Slots per chunk of the moment pass (its slot function is heavier than the VJP's; measured).
+#: Slots per chunk of the forward pass and of the moment pass of a Fisher diagonal (measured; the
+#: moment pass's slot function is heavier than the VJP's, and prefers fewer unrolled slots).
+FORWARD_CHUNK = 8
 REVERSE_CHUNK = 8
 
 
@@ -204,7 +206,7 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     feats = [gaussians.rgb] + ([proj.depth[:, None]] if with_depth else [])
     feats = jnp.concatenate(feats, -1)
     n_feat = feats.shape[1]
-    _, trav, _ = forward_traversal(proj, feats, bins)
+    _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
     rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, _N_MOMENTS, chunk=REVERSE_CHUNK)

@@ -395,6 +395,7 @@ def forward_traversal(
     *,
     tile_capacity: int | None = None,
     entropy: bool = False,
+    chunk: int = CHUNK,
 ) -> tuple[Float[Array, "f t q"], Traversal, Float[Array, "f t q"] | None]:
     """Front-to-back compositing of ``features`` over every tile's list: ``sum_i w_i f_i``.
 
@@ -427,12 +428,12 @@ def forward_traversal(
             end = jnp.where(stop, j, end)
             return jnp.where(comp, t_next, trans), acc, ent, alive & ~stop, end
 
-        def chunk(carry):
+        def body(carry):
             j0, state = carry
-            rows, _ = _chunk_rows(table, start, j0, CHUNK)
-            for c in range(CHUNK):
+            rows, _ = _chunk_rows(table, start, j0, chunk)
+            for c in range(chunk):
                 state = step(j0 + c, rows[:, c], state)
-            return j0 + CHUNK, state
+            return j0 + chunk, state
 
         def more(carry):
             j0, (_, _, _, alive, _) = carry
@@ -444,7 +445,7 @@ def forward_traversal(
         alive = jnp.ones(px.shape, bool)
         end = jnp.broadcast_to(length[:, None], px.shape).astype(jnp.int32)
         init = (jnp.int32(0), (trans, acc, ent, alive, end))
-        _, (trans, acc, ent, _, end) = jax.lax.while_loop(more, chunk, init)
+        _, (trans, acc, ent, _, end) = jax.lax.while_loop(more, body, init)
         return trans, jnp.stack(acc), (jnp.stack(ent) if entropy else jnp.zeros((), dtype)), end
 
     trans, acc, ent, end = jax.lax.map(run_block, (blocks.start, blocks.length, blocks.px, blocks.py))
