@@ -64,7 +64,6 @@ def run_case(kind: str, n: int, cap: int | None, repeats: int) -> dict:
 
 def run_peer(name: str, path: str, n: int, repeats: int) -> dict:
     sys.path.insert(0, HERE)
-    import jax
     import jax.numpy as jnp
 
     from common import benchmark_camera, best_time, peak_rss_mb, synthetic_volume, timed_first_call

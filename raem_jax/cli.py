@@ -81,7 +81,7 @@ def scene_demo(
     """
     import jax
 
-    from . import fisher, groundtruth, metrics, policies
+    from . import groundtruth, metrics, policies
     from .camera import unstack_cameras
     from .frames import Frame
     from .mapping import unproject

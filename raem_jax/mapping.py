@@ -8,7 +8,6 @@ pixel's footprint); opacity logit 0.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float, UInt8
 

@@ -13,7 +13,7 @@ import pytest
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.gaussians import Gaussians
-from raem_jax.render import render, render_features
+from raem_jax.render import render
 
 
 # ---------------------------------------------------------------------------------- dense reference

@@ -9,7 +9,7 @@ from scipy.stats import norm
 from raem_jax import fisher, policies
 from raem_jax.policies import POLICIES, PolicyConfig, Selection, TrainState
 
-from test_fisher import _camera, _dense_weights, _params, _scene, _shifted
+from test_fisher import _dense_weights, _params, _scene, _shifted
 
 CONFIG = PolicyConfig(chunk=2)
 
