@@ -57,6 +57,7 @@ __all__ = [
     "render",
     "render_features",
     "reverse_traversal",
+    "sort_keys",
     "tiles_to_image",
 ]
 
@@ -111,6 +112,7 @@ class TileBins(eqx.Module):
     tile: int = eqx.field(static=True, default=TILE)  # tile side in pixels
     width: int | None = eqx.field(static=True, default=None)  # image size (None: whole tiles)
     height: int | None = eqx.field(static=True, default=None)
+    tile_capacity: int | None = eqx.field(static=True, default=None)  # 16 x 16 list cap, if any
 
 
 class Traversal(eqx.Module):
@@ -183,9 +185,8 @@ def _bucket(n: int) -> int:
 
 @jax.jit
 def _max_pairs(gaussians: Gaussians, cameras: Camera) -> Int[Array, ""]:
-    def one(cam):
-        proj = project(gaussians, cam)
-        return jnp.maximum(count_pairs(proj, cam.width, cam.height, FINE_TILE), count_pairs(proj, cam.width, cam.height))
+    def one(cam):  # the 8 x 8 pairs; a truncated render's 16 x 16 pairs are never more
+        return count_pairs(project(gaussians, cam), cam.width, cam.height, FINE_TILE)
 
     if cameras.batch_shape:
         return jnp.max(jax.vmap(one)(cameras))
@@ -200,6 +201,26 @@ def pair_capacity(gaussians: Gaussians, cameras: Camera, *, headroom: float = 1.
     move or grow during optimization.
     """
     return _bucket(math.ceil(int(_max_pairs(gaussians, cameras)) * headroom))
+
+
+def _host_sort(keys: Array) -> Array:
+    return jax.pure_callback(
+        lambda a: np.sort(np.asarray(a), axis=-1),
+        jax.ShapeDtypeStruct(keys.shape, keys.dtype),
+        keys,
+        vmap_method="broadcast_all",
+    )
+
+
+def sort_keys(keys: Int[Array, " n"]) -> Int[Array, " n"]:
+    """Ascending sort of one unsigned-integer key array (the renderer's only sort primitive).
+
+    On the CPU backend it runs NumPy's vectorized sort through a host callback, measured 10x
+    faster than XLA's comparator sort (1.5 ms against 15 ms for 262,144 keys on the 2-core
+    machine); on every other backend it is ``jnp.sort``. Equal keys are identical, so both give
+    the same result.
+    """
+    return jax.lax.platform_dependent(keys, cpu=_host_sort, default=jnp.sort)
 
 
 def depth_order(depth: Float[Array, " n"], valid: Bool[Array, " n"]) -> Int[Array, " n"]:
@@ -225,18 +246,78 @@ def depth_order(depth: Float[Array, " n"], valid: Bool[Array, " n"]) -> Int[Arra
     order = jnp.arange(n, dtype=jnp.int32)
     for shift in range(0, key_bits, digit_bits):
         digit = (q[order] >> shift) & jnp.uint32(2 ** min(digit_bits, key_bits - shift) - 1)
-        order = order[(jnp.sort((digit << pos_bits) | pos) & mask).astype(jnp.int32)]
+        order = order[(sort_keys((digit << pos_bits) | pos) & mask).astype(jnp.int32)]
     return order
 
 
-def bin_tiles(
-    proj: ProjectedGaussians, width: int, height: int, capacity: int, *, tile: int = TILE
-) -> TileBins:
-    """Sort (tile, splat) pairs by tile, then by depth (ties: lower index first), in ``capacity`` slots.
+def _pairs(proj: ProjectedGaussians, tiles_x: int, tiles_y: int, tile: int, capacity: int):
+    """The (splat, tile) pairs in splat order, in ``capacity`` slots, with the splats' tile rectangles.
 
-    Pairs beyond ``capacity`` are dropped; ``true_count`` keeps every tile's full list length so
-    that truncation is counted exactly.
+    Returns the splat and tile of every slot, whether the slot holds a pair, the rectangles and
+    the total number of pairs (which may exceed ``capacity``; the pairs beyond it are dropped).
     """
+    n = proj.depth.shape[0]
+    rects = _tile_rects(proj, tiles_x, tiles_y, tile)
+    x0, x1, y0, y1, touches = rects
+    w = x1 - x0 + 1
+    area = jnp.where(touches, w * (y1 - y0 + 1), 0)
+    incl = jnp.cumsum(area)
+    total = incl[-1] if n else jnp.zeros((), jnp.int32)
+    excl = incl - area
+    # Pair k belongs to the splat whose [excl, incl) range holds k: mark range starts, running max.
+    ids = jnp.arange(n, dtype=jnp.int32)
+    starts = jnp.zeros(capacity, jnp.int32).at[jnp.where(area > 0, excl, capacity)].max(ids, mode="drop")
+    g = jax.lax.cummax(starts)
+    k = jnp.arange(capacity, dtype=jnp.int32)
+    local = k - excl[g]
+    tx, ty = x0[g] + local % w[g], y0[g] + local // w[g]
+    return g, tx, ty, k < total, rects, total
+
+
+def _sorted_keys(tile_id, g, rank, used, n: int):
+    """Ascending ``tile * n + rank`` keys of the used pair slots; unused slots sort last."""
+    nn = jnp.uint32(max(n, 1))
+    key = tile_id.astype(jnp.uint32) * nn + rank[g].astype(jnp.uint32)
+    return sort_keys(jnp.where(used, key, jnp.uint32(2**32 - 1)))
+
+
+def _list_bounds(key, n_tiles: int, nn):
+    """First pair and pair count of every tile in a sorted key array."""
+    bounds = jnp.searchsorted(key, jnp.arange(n_tiles + 1, dtype=jnp.uint32) * nn, method="scan_unrolled")
+    bounds = bounds.astype(jnp.int32)
+    return bounds[:-1], bounds[1:] - bounds[:-1]
+
+
+def _rect_counts(rects, tiles_x: int, tiles_y: int):
+    """Full per-tile list lengths from a 2D difference array of the splats' tile rectangles."""
+    x0, x1, y0, y1, touches = rects
+    one = touches.astype(jnp.int32)
+    diff = jnp.zeros((tiles_y + 1, tiles_x + 1), jnp.int32)
+    diff = diff.at[y0, x0].add(one).at[y0, x1 + 1].add(-one)
+    diff = diff.at[y1 + 1, x0].add(-one).at[y1 + 1, x1 + 1].add(one)
+    return jnp.cumsum(jnp.cumsum(diff, 0), 1)[:tiles_y, :tiles_x].reshape(-1)
+
+
+def bin_tiles(
+    proj: ProjectedGaussians,
+    width: int,
+    height: int,
+    capacity: int,
+    *,
+    tile: int = FINE_TILE,
+    tile_capacity: int | None = None,
+) -> TileBins:
+    """Front-to-back splat lists of ``tile`` x ``tile`` tiles, in ``capacity`` (tile, splat) slots.
+
+    Pairs are sorted by tile, then by depth (ties: lower index first). With ``tile_capacity``,
+    each list keeps only the splats among the first ``tile_capacity`` of its 16 x 16 tile's list
+    (SPEC 4's truncation, whatever ``tile`` divides 16): the 16 x 16 lists are binned as well, and
+    each finer list is cut at the depth rank of its 16 x 16 tile's last kept splat. Pairs beyond
+    ``capacity`` are dropped; ``true_count`` keeps every list's full length, so that truncation
+    is counted exactly.
+    """
+    if tile_capacity is not None and TILE % tile:
+        raise ValueError(f"bin_tiles: a truncated list needs a tile size dividing {TILE}, got {tile}")
     tiles_x, tiles_y = _tile_grid(width, height, tile)
     n_tiles = tiles_x * tiles_y
     n = proj.depth.shape[0]
@@ -245,39 +326,32 @@ def bin_tiles(
             f"bin_tiles: {n_tiles} tiles x {n} Gaussians overflows the 32-bit sort key; "
             "render at a lower resolution or in parts"
         )
-    x0, x1, y0, y1, touches = _tile_rects(proj, tiles_x, tiles_y, tile)
-    w = x1 - x0 + 1
-    area = jnp.where(touches, w * (y1 - y0 + 1), 0)
-    incl = jnp.cumsum(area)
-    total = incl[-1] if n else jnp.zeros((), jnp.int32)
-    excl = incl - area
-
-    # Pair k belongs to the splat whose [excl, incl) range holds k: mark range starts, running max.
-    ids = jnp.arange(n, dtype=jnp.int32)
-    starts = jnp.zeros(capacity, jnp.int32).at[jnp.where(area > 0, excl, capacity)].max(ids, mode="drop")
-    g = jax.lax.cummax(starts)
-    k = jnp.arange(capacity, dtype=jnp.int32)
-    local = k - excl[g]
-    tile_id = (y0[g] + local // w[g]) * tiles_x + (x0[g] + local % w[g])
-
-    order = depth_order(proj.depth, touches)
-    rank = jnp.zeros(n, jnp.int32).at[order].set(ids)
+    order = depth_order(proj.depth, proj.valid & (proj.opacity > ALPHA_MIN))
+    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
     nn = jnp.uint32(max(n, 1))
-    key = tile_id.astype(jnp.uint32) * nn + rank[g].astype(jnp.uint32)
-    key = jnp.where(k < total, key, jnp.uint32(2**32 - 1))
-    key = jnp.sort(key)
+    g, tx, ty, used, rects, total = _pairs(proj, tiles_x, tiles_y, tile, capacity)
+    key = _sorted_keys(ty * tiles_x + tx, g, rank, used, n)
     gaussian = order[(key % nn).astype(jnp.int32)]
-    bounds = jnp.searchsorted(key, jnp.arange(n_tiles + 1, dtype=jnp.uint32) * nn, method="scan_unrolled")
-    bounds = bounds.astype(jnp.int32)
-    start, count = bounds[:-1], bounds[1:] - bounds[:-1]
+    start, count = _list_bounds(key, n_tiles, nn)
+    # The sorted lists are complete unless the pairs overflowed the capacity.
+    true_count = jnp.where(total <= capacity, count, _rect_counts(rects, tiles_x, tiles_y))
 
-    # Full per-tile counts from a 2D difference array of the splats' tile rectangles.
-    one = touches.astype(jnp.int32)
-    diff = jnp.zeros((tiles_y + 1, tiles_x + 1), jnp.int32)
-    diff = diff.at[y0, x0].add(one).at[y0, x1 + 1].add(-one)
-    diff = diff.at[y1 + 1, x0].add(-one).at[y1 + 1, x1 + 1].add(one)
-    true_count = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:tiles_y, :tiles_x].reshape(-1)
-    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y, tile, width, height)
+    if tile_capacity is not None:
+        # A splat's 16 x 16 pairs are its pairs with the first of its tiles inside each 16 x 16 tile.
+        k = TILE // tile
+        coarse_x, coarse_y = -(-tiles_x // k), -(-tiles_y // k)
+        x0, _, y0, _, _ = rects
+        first = (tx == jnp.maximum(x0[g], tx - tx % k)) & (ty == jnp.maximum(y0[g], ty - ty % k))
+        coarse_key = _sorted_keys((ty // k) * coarse_x + tx // k, g, rank, used & first, n)
+        coarse_start, coarse_count = _list_bounds(coarse_key, coarse_x * coarse_y, nn)
+        last = coarse_key[jnp.clip(coarse_start + tile_capacity - 1, 0, capacity - 1)] % nn
+        limit = jnp.where(coarse_count > tile_capacity, last, nn - 1)  # largest depth rank kept
+        ty, tx = np.divmod(np.arange(n_tiles), tiles_x)
+        parent = jnp.asarray((ty // k) * coarse_x + tx // k, jnp.int32)
+        query = jnp.arange(n_tiles, dtype=jnp.uint32) * nn + limit[parent]
+        end = jnp.searchsorted(key, query, side="right", method="scan_unrolled").astype(jnp.int32)
+        count = jnp.minimum(count, end - start)
+    return TileBins(gaussian, start, count, true_count, tiles_x, tiles_y, tile, width, height, tile_capacity)
 
 
 # ---------------------------------------------------------------------------------- traversal
@@ -384,16 +458,11 @@ def _slot(j, row, length, px, py, gid=None):
     return _Slot(gid, in_list, dx, dy, r, o, gauss, alpha, row[:, 4:].T)
 
 
-def _list_length(bins: TileBins, tile_capacity: int | None):
-    return bins.count if tile_capacity is None else jnp.minimum(bins.count, tile_capacity)
-
-
 def forward_traversal(
     proj: ProjectedGaussians,
     features: Float[Array, "n f"],
     bins: TileBins,
     *,
-    tile_capacity: int | None = None,
     entropy: bool = False,
     chunk: int = CHUNK,
 ) -> tuple[Float[Array, "f t q"], Traversal, Float[Array, "f t q"] | None]:
@@ -405,7 +474,7 @@ def forward_traversal(
     """
     dtype = features.dtype
     n_feat = features.shape[1]
-    length = _list_length(bins, tile_capacity)
+    length = bins.count
     blocks = _blocks(bins, length, dtype)
     table = _pair_table(proj, features, bins)
 
@@ -549,22 +618,22 @@ def reverse_traversal(
 
 
 # ---------------------------------------------------------------------------------- composite
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
-def _composite(uv, radius, opacity, features, static_arrays, tile_capacity):
+@jax.custom_vjp
+def _composite(uv, radius, opacity, features, static_arrays):
     depth, valid, bins = static_arrays
     proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
-    acc, _, _ = forward_traversal(proj, features, bins, tile_capacity=tile_capacity)
+    acc, _, _ = forward_traversal(proj, features, bins)
     return acc
 
 
-def _composite_fwd(uv, radius, opacity, features, static_arrays, tile_capacity):
+def _composite_fwd(uv, radius, opacity, features, static_arrays):
     depth, valid, bins = static_arrays
     proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
-    acc, trav, _ = forward_traversal(proj, features, bins, tile_capacity=tile_capacity)
+    acc, trav, _ = forward_traversal(proj, features, bins)
     return acc, (uv, radius, opacity, features, static_arrays, trav)
 
 
-def _composite_bwd(tile_capacity, res, g_acc):
+def _composite_bwd(res, g_acc):
     uv, radius, opacity, features, static_arrays, trav = res
     depth, valid, bins = static_arrays
     proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
@@ -596,22 +665,23 @@ def composite(
     bins: TileBins,
     width: int,
     height: int,
-    *,
-    tile_capacity: int | None = None,
 ) -> Float[Array, "h w f"]:
-    """Differentiable ``sum_i w_i f_i`` image of per-splat features (custom VJP, reverse traversal)."""
+    """Differentiable ``sum_i w_i f_i`` image of per-splat features (custom VJP, reverse traversal).
+
+    The lists are those of ``bins``, truncated there if it was binned with a ``tile_capacity``.
+    """
     static_arrays = (
         jax.lax.stop_gradient(proj.depth),
         proj.valid,
         jax.tree.map(jax.lax.stop_gradient, bins),
     )
-    acc = _composite(proj.uv, proj.radius, proj.opacity, features, static_arrays, tile_capacity)
+    acc = _composite(proj.uv, proj.radius, proj.opacity, features, static_arrays)
     return tiles_to_image(jnp.moveaxis(acc, 0, -1), bins, width, height)
 
 
-def _overflow(bins: TileBins, tile_capacity: int | None) -> Int[Array, ""]:
+def _overflow(bins: TileBins) -> Int[Array, ""]:
     """Number of 16 x 16 tiles whose list was truncated (by ``tile_capacity`` or the pair capacity)."""
-    cut = (_list_length(bins, tile_capacity) < bins.true_count).reshape(bins.tiles_y, bins.tiles_x)
+    cut = (bins.count < bins.true_count).reshape(bins.tiles_y, bins.tiles_x)
     k = TILE // bins.tile
     if k > 1:
         ty, tx = -(-bins.tiles_y // k), -(-bins.tiles_x // k)
@@ -637,15 +707,12 @@ def _resolve_capacity(gaussians, camera, pair_cap):
 @functools.partial(jax.jit, static_argnames=("tile_capacity", "pair_cap"))
 def _render(gaussians: Gaussians, camera: Camera, extra, tile_capacity, pair_cap):
     proj = project(gaussians, camera)
-    tile = TILE if tile_capacity is not None else FINE_TILE
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=tile)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile_capacity=tile_capacity)
     feats = [gaussians.rgb, proj.depth[:, None], jnp.ones_like(proj.depth)[:, None]]
     if extra is not None:
         feats.append(extra)
-    image = composite(
-        proj, jnp.concatenate(feats, -1), bins, camera.width, camera.height, tile_capacity=tile_capacity
-    )
-    return image, _overflow(bins, tile_capacity)
+    image = composite(proj, jnp.concatenate(feats, -1), bins, camera.width, camera.height)
+    return image, _overflow(bins)
 
 
 def _check_render_args(gaussians, camera, tile_capacity):

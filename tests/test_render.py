@@ -20,8 +20,11 @@ from raem_jax.render import (
 
 
 # ------------------------------------------------------------------------------ references
-def dense_numpy(g: Gaussians, cam: Camera) -> np.ndarray:
-    """Float64 dense composite (H, W, 5: rgb, depth, silhouette) with SPEC 4's constants."""
+def dense_numpy(g: Gaussians, cam: Camera, subset=None) -> np.ndarray:
+    """Float64 dense composite (H, W, 5: rgb, depth, silhouette) with SPEC 4's constants.
+
+    ``subset`` (bool (N,)) composites only those Gaussians.
+    """
     means = np.asarray(g.means, np.float64)
     w2c = np.asarray(cam.w2c, np.float64)
     fx, fy, cx, cy = (float(np.asarray(x)) for x in (cam.fx, cam.fy, cam.cx, cam.cy))
@@ -30,6 +33,8 @@ def dense_numpy(g: Gaussians, cam: Camera) -> np.ndarray:
     ok = (z > cam.near) & (z < cam.far) & (np.asarray(g.mask) > 0.5)
     o = 1.0 / (1.0 + np.exp(-np.asarray(g.logit_opacities, np.float64)))
     ok &= o > ALPHA_MIN
+    if subset is not None:
+        ok &= subset
     order = np.argsort(np.where(ok, z, np.inf), kind="stable")
     uu, vv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
     trans = np.ones_like(uu)
@@ -99,20 +104,25 @@ def random_scene(rng, n, *, sigma=(0.02, 0.2), depth=(1.5, 4.0), spread=1.0, dty
     )
 
 
-def true_tile_counts(g: Gaussians, cam: Camera) -> np.ndarray:
-    """Per-tile list length by brute force: Gaussians whose opacity-aware square meets the tile."""
+def tile_members(g: Gaussians, cam: Camera) -> np.ndarray:
+    """(tiles_y, tiles_x, N) bool by brute force: Gaussians whose opacity-aware square meets the 16 x 16 tile."""
     p = project(g, cam)
     uv, r, o = np.asarray(p.uv), np.asarray(p.radius), np.asarray(p.opacity)
     valid = np.asarray(p.valid) & (o > ALPHA_MIN)
     ext = r * np.sqrt(2 * np.log(np.maximum(255 * o, 1.0)))
     tx, ty = -(-cam.width // 16), -(-cam.height // 16)
-    counts = np.zeros((ty, tx), int)
+    members = np.zeros((ty, tx, len(o)), bool)
     for j in range(ty):
         for i in range(tx):
             meet = (uv[:, 0] + ext >= 16 * i) & (uv[:, 0] - ext < 16 * (i + 1))
             meet &= (uv[:, 1] + ext >= 16 * j) & (uv[:, 1] - ext < 16 * (j + 1))
-            counts[j, i] = np.sum(valid & meet)
-    return counts.reshape(-1)
+            members[j, i] = valid & meet
+    return members
+
+
+def true_tile_counts(g: Gaussians, cam: Camera) -> np.ndarray:
+    """Per-tile list length by brute force."""
+    return tile_members(g, cam).sum(-1).reshape(-1)
 
 
 def rotated_camera(width, height, seed):
@@ -186,12 +196,35 @@ def test_overflow_counts_truncated_tiles(cap):
     assert int(render(g, cam).overflow) == 0
 
 
+@pytest.mark.parametrize("cap,cam_kind", [(3, "identity"), (12, "rotated"), (40, "identity")])
+def test_capped_render_equals_truncated_dense_reference(cap, cam_kind):
+    """A capped render composites, in every 16 x 16 tile, the tile's first ``cap`` Gaussians by depth."""
+    rng = np.random.default_rng(cap)
+    g = random_scene(rng, 200, sigma=(0.03, 0.12))
+    cam = CAMERAS[cam_kind](72, 56)
+    members = tile_members(g, cam)
+    z = np.asarray(project(g, cam).depth, np.float64)
+    ref = np.zeros((cam.height, cam.width, 5))
+    for j in range(members.shape[0]):
+        for i in range(members.shape[1]):
+            ids = np.flatnonzero(members[j, i])
+            kept = ids[np.argsort(z[ids], kind="stable")[:cap]]
+            sub = np.zeros(g.capacity, bool)
+            sub[kept] = True
+            ref[16 * j : 16 * (j + 1), 16 * i : 16 * (i + 1)] = dense_numpy(g, cam, sub)[16 * j : 16 * (j + 1), 16 * i : 16 * (i + 1)]
+    out = render(g, cam, tile_capacity=cap)
+    assert int(out.overflow) == int(np.sum(members.sum(-1) > cap)) > 0
+    np.testing.assert_allclose(out.rgb, ref[..., :3], atol=1e-5)
+    np.testing.assert_allclose(out.depth, ref[..., 3], atol=1e-5)
+    np.testing.assert_allclose(out.silhouette, ref[..., 4], atol=1e-5)
+
+
 def test_tile_lists_match_brute_force():
     rng = np.random.default_rng(5)
     g = random_scene(rng, 300)
     cam = CAMERAS["rotated"](64, 48)
     proj = project(g, cam)
-    bins = bin_tiles(proj, cam.width, cam.height, pair_capacity(g, cam))
+    bins = bin_tiles(proj, cam.width, cam.height, pair_capacity(g, cam), tile=16)
     np.testing.assert_array_equal(bins.count, true_tile_counts(g, cam))
     np.testing.assert_array_equal(bins.true_count, bins.count)
     # every list is sorted front to back
