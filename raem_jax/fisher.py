@@ -222,6 +222,100 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     return jnp.where(proj.valid[:, None], h, 0.0)
 
 
+# ---------------------------------------------------------------------------------- contracted scores
+#: Slots per chunk of the contracted score pass (its slot function is lighter than the moment pass's).
+SCORE_CHUNK = 16
+#: Columns of the per-Gaussian score coefficients (10 geometric, 1 color, 5 depth).
+_N_COEF = 16
+
+
+def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_weight):
+    """Per-Gaussian coefficients of the contracted score ``sum_j (d out / d w_j)^2 inv_j`` (n, 16).
+
+    With ``Q = J diag(inv) J^T`` over the image-space values ``theta = (u, v, r, o, c, z)`` and
+    ``d alpha / d (u, v, r, o) = G K b`` (``K = diag(o/r^2, o/r^2, o/r^3, 1)``, pixel basis
+    ``b = (dx, dy, d^2, 1)``), a slot's score at a pixel is
+    ``A2 G^2 b^T (K Q_geo K) b + w^2 sum_c Q_cc + dw (2 w G a_D b.(K Q_geo,z) + w^2 Q_zz)`` with
+    ``A2 = sum_c a_c^2 + dw a_D^2``. Colors and geometry do not mix in ``Q`` (u, v, r, o, z do
+    not depend on rgb). Columns: the 10 Horner coefficients of ``b^T M b`` (off-diagonal terms
+    doubled), ``sum_c Q_cc``, then ``2 dw K Q_geo,z`` (4) and ``dw Q_zz``.
+    """
+    dtype = gaussians.dtype
+    cam_args = tuple(x.astype(dtype) for x in (camera.rotation, camera.translation, camera.fx, camera.fy, camera.cx, camera.cy))
+    jac = jax.vmap(jax.jacfwd(_theta), in_axes=(0,) + (None,) * 6)(pack_parameters(gaussians), *cam_args)
+    jac = jnp.where(proj.valid[:, None, None], jac, 0.0)  # (n, theta, param)
+
+    def q(i, j):
+        return jnp.sum(jac[:, i] * jac[:, j] * inv, -1)
+
+    r = jnp.where(proj.valid, proj.radius, 1.0)
+    o = proj.opacity
+    kk = (o / (r * r), o / (r * r), o / (r * r * r), jnp.ones_like(o))
+    m = {(i, j): q(i, j) * kk[i] * kk[j] for i in range(4) for j in range(i, 4)}
+    cols = [m[0, 0], 2 * m[0, 1], 2 * m[0, 2], 2 * m[0, 3], m[1, 1], 2 * m[1, 2], 2 * m[1, 3], m[2, 2], 2 * m[2, 3], m[3, 3]]
+    cols.append(q(4, 4) + q(5, 5) + q(6, 6))
+    cols += [2 * depth_weight * q(i, 7) * kk[i] for i in range(4)]
+    cols.append(depth_weight * q(7, 7))
+    return jnp.stack(cols, -1)
+
+
+def _score_slot_fn(n_feat: int, depth_weight):
+    """Reverse-traversal reduction of the contracted score: one pixel sum per slot (no moments)."""
+
+    def slot_fn(ctx: SlotContext, after):
+        s = ctx.slot
+        vals = s.features  # (n_feat + 16, t): r, g, b[, z], coefficients
+        c = [x[:, None] for x in vals[n_feat:]]
+        a = [vals[k][:, None] * ctx.trans - after[k] * ctx.inv_one_minus for k in range(n_feat)]
+        w, g = ctx.weight, ctx.dalpha_dtheta[3]
+        dx, dy = s.dx, s.dy
+        d2 = dx * dx + dy * dy
+        quad = dx * (c[0] * dx + c[1] * dy + c[2] * d2 + c[3]) + dy * (c[4] * dy + c[5] * d2 + c[6])
+        quad = quad + d2 * (c[7] * d2 + c[8]) + c[9]
+        a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+        ww = w * w
+        score = ww * c[10]
+        if n_feat == 4:  # the depth term (dw folded into the coefficients)
+            a2 = a2 + depth_weight * (a[3] * a[3])
+            score = score + w * g * a[3] * (c[11] * dx + c[12] * dy + c[13] * d2 + c[14]) + ww * c[15]
+        score = score + a2 * (g * g) * quad
+        after = tuple(after[k] + w * vals[k][:, None] for k in range(n_feat))
+        return jnp.sum(score, 1)[:, None], after
+
+    return slot_fn
+
+
+def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_cap: int, with_depth: bool):
+    """Each Gaussian's share ``sum_{j of i} H(x)_j inv_j`` of one view's score (N,), traceable.
+
+    The same traversals as :func:`_view_hessian`, but every slot's derivatives are contracted with
+    the gathered weights ``inv`` at once, so a slot costs one pixel sum instead of 27.
+    """
+    dtype = gaussians.dtype
+    proj = project(gaussians, camera)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
+    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
+    n_feat = feats.shape[1]
+    _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
+    dw = jnp.asarray(depth_weight, dtype)
+    coef = _score_coefficients(gaussians, camera, proj, inv.astype(dtype), dw)
+    after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
+    table = jnp.concatenate([feats, coef], -1)
+    rows = reverse_traversal(proj, table, bins, trav, _score_slot_fn(n_feat, dw), after0, 1, chunk=SCORE_CHUNK)
+    return jnp.where(proj.valid, rows[:, 0], 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
+def _chunk_scores(gaussians, cameras, inv, depth_weight, pair_cap, with_depth):
+    """Scores (c,) of a fixed-size chunk of stacked views, one after the other (``lax.map``)."""
+    return jax.lax.map(lambda c: jnp.sum(_view_scores(gaussians, c, inv, depth_weight, pair_cap, with_depth)), cameras)
+
+
+@functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
+def _view_scores_jit(gaussians, camera, inv, depth_weight, pair_cap, with_depth):
+    return _view_scores(gaussians, camera, inv, depth_weight, pair_cap, with_depth)
+
+
 @functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
 def _view_hessian_jit(gaussians, camera, depth_weight, pair_cap, with_depth):
     return _view_hessian(gaussians, camera, depth_weight, pair_cap, with_depth)
@@ -235,11 +329,6 @@ def _chunk_hessian(gaussians, cameras, depth_weight, pair_cap, with_depth):
     per-slot scatter, measured 5x slower per view on CPU.
     """
     return jax.lax.map(lambda c: _view_hessian(gaussians, c, depth_weight, pair_cap, with_depth), cameras)
-
-
-@jax.jit
-def _contract(h, inv):
-    return jnp.einsum("cnj,nj->c", h, inv)
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -407,7 +496,7 @@ def eig_scores(
     dw = _check_depth_weight(fn, depth_weight)
     cap = _resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
     inv = _inverse_weights(gaussians, h_train, lam, mask)
-    parts = map_chunks(lambda c, _: _contract(_chunk_hessian(gaussians, c, dw, cap, dw > 0), inv), cams, chunk)
+    parts = map_chunks(lambda c, _: _chunk_scores(gaussians, c, inv, dw, cap, dw > 0), cams, chunk)
     return jnp.concatenate(parts)[: cams.batch_shape[0]]
 
 
@@ -421,9 +510,16 @@ def eig_per_gaussian(
     pair_capacity: int | None = None,
 ) -> Float[Array, " n"]:
     """Each Gaussian's share ``sum_{j of i} H(x)_j / (H_train_j + lambda)`` of one view's EIG."""
-    h = view_fisher_diagonal(gaussians, camera, depth_weight=depth_weight, pair_capacity=pair_capacity)
+    fn = "eig_per_gaussian"
+    _check_gaussians(fn, gaussians)
+    _check_lam(fn, lam)
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise ValueError(f"{fn}: expected one unbatched Camera")
+    dw = _check_depth_weight(fn, depth_weight)
+    camera = canonical_camera(camera, gaussians.dtype)
+    cap = _resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
     inv = _inverse_weights(gaussians, h_train, lam, None)
-    return jnp.sum(pack_parameters(h) * inv, -1)
+    return _view_scores_jit(gaussians, camera, inv, dw, cap, dw > 0)
 
 
 def uncertainty_image(

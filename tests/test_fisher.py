@@ -94,15 +94,20 @@ def _shifted(dx, dy=0.0):
     return _camera(w2c=w2c)
 
 
-def _by_hand_eig(g, cam, h_train, lam, keep=None):
-    """EIG from one view's diagonal pytree: sum over kept Gaussians of H / (H_train + lam)."""
-    h = fisher.view_fisher_diagonal(g, cam)
+def _by_hand_shares(g, cam, h_train, lam, keep=None, depth_weight=0.0):
+    """Per-Gaussian EIG from one view's diagonal pytree: H / (H_train + lam) summed per kept Gaussian."""
+    h = fisher.view_fisher_diagonal(g, cam, depth_weight=depth_weight)
     per = 0.0
     for k in ("means", "log_scales", "logit_opacities", "rgb"):
         x = getattr(h, k) / (getattr(h_train, k) + lam)
         per = per + (x.reshape(x.shape[0], -1).sum(-1))
     keep = g.active_bool if keep is None else keep & g.active_bool
-    return float(jnp.sum(jnp.where(keep, per, 0.0)))
+    return jnp.where(keep, per, 0.0)
+
+
+def _by_hand_eig(g, cam, h_train, lam, keep=None, depth_weight=0.0):
+    """EIG from one view's diagonal pytree: sum over kept Gaussians of H / (H_train + lam)."""
+    return float(jnp.sum(_by_hand_shares(g, cam, h_train, lam, keep, depth_weight)))
 
 
 # ---------------------------------------------------------------------------------- tests
@@ -165,6 +170,22 @@ def test_accumulate_and_batched_scores_equal_one_at_a_time():
     np.testing.assert_allclose(batched, one_by_one, rtol=1e-10)
     np.testing.assert_allclose(listed, batched, rtol=1e-12)
     assert len(set(np.round(np.asarray(batched), 6))) == 3  # distinct views, distinct scores
+
+
+@pytest.mark.parametrize(("width", "height", "depth_weight"), [(32, 32, 0.0), (36, 20, 2.0), (40, 24, 0.5)])
+def test_contracted_scores_equal_the_contracted_diagonal(width, height, depth_weight):
+    """Scores contract every slot with 1 / (H_train + lam) directly; the diagonal route is independent."""
+    g = _scene(seed=7)
+    rng = np.random.default_rng(7)
+    h_train = fisher.unpack_parameters(jnp.asarray(rng.uniform(0.0, 50.0, (g.capacity, 8))), g)
+    w2c = np.eye(4)
+    w2c[:3, 3] = [0.2, -0.1, 0.3]
+    cams = [_camera(width, height), _camera(width, height, w2c=w2c)]
+    got = fisher.eig_scores(g, cams, h_train, lam=0.05, depth_weight=depth_weight, chunk=2)
+    want = [_by_hand_eig(g, c, h_train, 0.05, depth_weight=depth_weight) for c in cams]
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+    shares = fisher.eig_per_gaussian(g, cams[1], h_train, lam=0.05, depth_weight=depth_weight)
+    np.testing.assert_allclose(shares, _by_hand_shares(g, cams[1], h_train, 0.05, depth_weight=depth_weight), rtol=1e-9, atol=1e-14)
 
 
 def test_masked_score_is_the_restricted_sum():
