@@ -20,11 +20,18 @@ respect to Gaussian i goes through the slot's eight image-space values
 ``g_D = (dD/dalpha * dalpha/d(u, v, r, o), 0, w)``, with ``w = alpha T`` the compositing weight.
 The reverse traversal of the renderer (:func:`raem_jax.render.reverse_traversal`) visits every
 (tile, slot) pair once and reduces the pixel sums of the 8 x 8 second moment
-``M_i = sum_p (sum_c g_c g_c^T + depth_weight g_D g_D^T)`` to 27 distinct numbers per slot
-(the 4 x 4 geometric block, the geometry-color and geometry-depth cross terms and ``sum_p w^2``),
+``M_i = sum_p (sum_c g_c g_c^T + depth_weight g_D g_D^T)`` to the 15 numbers per slot that the
+diagonal needs (the 4 x 4 geometric block, the geometry-depth cross terms and ``sum_p w^2``; no
+parameter moves both a color and the geometry, so the color-geometry terms never reach it),
 scattered into the slot's Gaussian. Then ``H_i = diag(J_i^T M_i J_i)`` with ``J_i = d theta /
 d (mean, log_scale, logit, rgb)`` (8 x 8, :func:`jax.jacfwd` of the per-Gaussian projection). Only
 active Gaussians in front of the camera reach a tile list; every other one gets 0.
+
+**Scores without diagonals.** :func:`eig_scores` never forms ``H(x)``: every slot's derivatives
+are contracted with its Gaussian's gathered ``1 / (H_train + lambda)`` through
+``Q = J diag(inv) J^T`` (16 numbers per Gaussian and view, :func:`_score_coefficients`), so the
+reverse traversal reduces one number per slot instead of 15 and nothing is summed back per
+parameter.
 
 **Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
 split it into chunks of ``chunk`` views (the last chunk padded by repeating its last view, whose
@@ -73,7 +80,7 @@ __all__ = [
 #: Parameters per Gaussian, in packed order: mean x, y, z, log scale, opacity logit, r, g, b.
 N_PARAMS = 8
 #: Distinct per-slot second-moment sums (see :func:`_moment_layout`).
-_N_MOMENTS = 27
+_N_MOMENTS = 15
 #: Default number of views per compiled, vmapped chunk.
 DEFAULT_CHUNK = 4
 
@@ -106,10 +113,12 @@ def unpack_parameters(values: Float[Array, "n 8"], like: Gaussians) -> Gaussians
 
 # ---------------------------------------------------------------------------------- per-slot moments
 def _moment_layout(depth_weight):
-    """Index (8, 8) into the 27 moments plus a zero column (index 27), and the scale per entry.
+    """Index (8, 8) into the 15 moments plus a zero column (index 15), and the scale per entry.
 
-    Moments: 0-9 the upper triangle of ``sum A2 dA_i dA_j`` (i <= j, row-major); 10 + 4c + i the
-    cross term ``sum a_c w dA_i`` of color c; 22 + i ``depth_weight * sum a_D w dA_i``; 26 ``sum w^2``.
+    Moments: 0-9 the upper triangle of ``sum A2 dA_i dA_j`` (i <= j, row-major); 10 + i
+    ``depth_weight * sum a_D w dA_i``; 14 ``sum w^2``. The color-geometry cross moments are left
+    out (zero column): no parameter moves both a color and (u, v, r, o, z), so they never reach
+    ``diag(J^T M J)``.
     """
     idx = np.full((N_PARAMS, N_PARAMS), _N_MOMENTS, np.int32)
     k = 0
@@ -118,12 +127,10 @@ def _moment_layout(depth_weight):
             idx[i, j] = idx[j, i] = k
             k += 1
     for c in range(3):
-        for i in range(4):
-            idx[i, 4 + c] = idx[4 + c, i] = 10 + 4 * c + i
-        idx[4 + c, 4 + c] = 26
+        idx[4 + c, 4 + c] = 14
     for i in range(4):
-        idx[i, 7] = idx[7, i] = 22 + i
-    idx[7, 7] = 26
+        idx[i, 7] = idx[7, i] = 10 + i
+    idx[7, 7] = 14
     scale = jnp.ones((N_PARAMS, N_PARAMS)).at[7, 7].set(depth_weight)
     return idx, scale
 
@@ -135,7 +142,7 @@ REVERSE_CHUNK = 8
 
 
 def _moment_slot_fn(n_feat: int, depth_weight):
-    """The reverse-traversal reduction: 27 pixel sums of second moments per slot.
+    """The reverse-traversal reduction: 15 pixel sums of second moments per slot.
 
     ``d alpha / d (u, v, r, o) = G (o dx / r^2, o dy / r^2, o d^2 / r^3, 1)`` with ``G`` the unclamped
     Gaussian falloff (0 where alpha is clamped or not composited), so the pixel sums are taken over
@@ -161,13 +168,10 @@ def _moment_slot_fn(n_feat: int, depth_weight):
         ex, ey, ed = e * dx, e * dy, e * d2
         geo = [ex * dx, ex * dy, ex * d2, ex, ey * dy, ey * d2, ey, ed * d2, ed, e]
         geo = [jnp.sum(x, 1) for x in geo]  # upper triangle over the basis (dx, dy, d2, 1)
-        wg = w * g
         cross = []
-        for k in range(n_feat):
-            q = a[k] * wg
-            if k == 3:
-                q = depth_weight * q
-            cross.append([jnp.sum(q * dx, 1), jnp.sum(q * dy, 1), jnp.sum(q * d2, 1), jnp.sum(q, 1)])
+        if n_feat == 4:
+            q = depth_weight * (a[3] * (w * g))
+            cross = [jnp.sum(q * dx, 1), jnp.sum(q * dy, 1), jnp.sum(q * d2, 1), jnp.sum(q, 1)]
         o, r = s.opacity, s.radius
         k_uv = o / (r * r)
         kk = (k_uv, k_uv, k_uv / r, jnp.ones_like(o))
@@ -176,9 +180,9 @@ def _moment_slot_fn(n_feat: int, depth_weight):
             for j in range(i, 4):
                 rows.append(geo[t] * (kk[i] * kk[j]))
                 t += 1
-        for k in range(n_feat):
-            rows += [cross[k][i] * kk[i] for i in range(4)]
-        if n_feat == 3:
+        if n_feat == 4:
+            rows += [cross[i] * kk[i] for i in range(4)]
+        else:
             rows += [jnp.zeros_like(o)] * 4
         rows.append(jnp.sum(w * w, 1))
         after = tuple(after[k] + ctx.weight * vals[k][:, None] for k in range(n_feat))
@@ -289,7 +293,7 @@ def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_c
     """Each Gaussian's share ``sum_{j of i} H(x)_j inv_j`` of one view's score (N,), traceable.
 
     The same traversals as :func:`_view_hessian`, but every slot's derivatives are contracted with
-    the gathered weights ``inv`` at once, so a slot costs one pixel sum instead of 27.
+    the gathered weights ``inv`` at once, so a slot costs one pixel sum instead of 15.
     """
     dtype = gaussians.dtype
     proj = project(gaussians, camera)
