@@ -642,11 +642,16 @@ def _composite_bwd(res, g_acc):
     def slot_fn(ctx: SlotContext, carry):
         # The cotangent of every feature rides in the carry (it is per pixel, blocked with the
         # tiles); the cotangent contracted with the features behind the slot is the running sum.
+        # d alpha / d (u, v, r, o) = G (o dx / r^2, o dy / r^2, o d^2 / r^3, 1): the pixel sums run
+        # over (dx, dy, d^2, 1) times h = g_alpha G, and the per-slot constants come after (G is
+        # 0 wherever the slot is not composited, so g_alpha needs no mask).
         g_after, g = carry
-        f_i = ctx.slot.features
-        g_value = sum(gf * f_i[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
-        g_alpha = jnp.where(ctx.contrib, g_value * ctx.trans - g_after * ctx.inv_one_minus, 0.0)
-        g_theta = [jnp.sum(g_alpha * d, 1) for d in ctx.dalpha_dtheta]
+        s = ctx.slot
+        g_value = sum(gf * s.features[f][:, None] for f, gf in enumerate(g))  # sum_f g_f f_i
+        h = (g_value * ctx.trans - g_after * ctx.inv_one_minus) * ctx.dalpha_dtheta[3]
+        sums = [jnp.sum(h * s.dx, 1), jnp.sum(h * s.dy, 1), jnp.sum(h * (s.dx * s.dx + s.dy * s.dy), 1), jnp.sum(h, 1)]
+        k_uv = s.opacity / (s.radius * s.radius)
+        g_theta = [sums[0] * k_uv, sums[1] * k_uv, sums[2] * (k_uv / s.radius), sums[3]]
         g_feat = [jnp.sum(ctx.weight * gf, 1) for gf in g]
         return jnp.stack(g_theta + g_feat, -1), (g_after + ctx.weight * g_value, g)
 
