@@ -20,17 +20,18 @@ respect to Gaussian i goes through the slot's eight image-space values
 ``g_D = (dD/dalpha * dalpha/d(u, v, r, o), 0, w)``, with ``w = alpha T`` the compositing weight.
 The reverse traversal of the renderer (:func:`raem_jax.render.reverse_traversal`) visits every
 (tile, slot) pair once and reduces the pixel sums of the 8 x 8 second moment
-``M_i = sum_p (sum_c g_c g_c^T + depth_weight g_D g_D^T)`` to the 15 numbers per slot that the
-diagonal needs (the 4 x 4 geometric block, the geometry-depth cross terms and ``sum_p w^2``; no
-parameter moves both a color and the geometry, so the color-geometry terms never reach it),
+``M_i = sum_p (sum_c g_c g_c^T + depth_weight g_D g_D^T)`` to the 8 numbers per slot that the
+diagonal needs (11 with depth: the (u, v, r) block, the opacity term, the (u, v, r)-depth cross
+terms and ``sum_p w^2``; no parameter moves both a color and the geometry, nor both the opacity
+and (u, v, r, z), so the other terms never reach it),
 scattered into the slot's Gaussian. Then ``H_i = diag(J_i^T M_i J_i)`` with ``J_i = d theta /
 d (mean, log_scale, logit, rgb)`` (8 x 8, :func:`jax.jacfwd` of the per-Gaussian projection). Only
 active Gaussians in front of the camera reach a tile list; every other one gets 0.
 
 **Scores without diagonals.** :func:`eig_scores` never forms ``H(x)``: every slot's derivatives
 are contracted with its Gaussian's gathered ``1 / (H_train + lambda)`` through
-``Q = J diag(inv) J^T`` (16 numbers per Gaussian and view, :func:`_score_coefficients`), so the
-reverse traversal reduces one number per slot instead of 15 and nothing is summed back per
+``Q = J diag(inv) J^T`` (12 numbers per Gaussian and view, :func:`_score_coefficients`), so the
+reverse traversal reduces one number per slot instead of 8 and nothing is summed back per
 parameter.
 
 **Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
@@ -79,8 +80,6 @@ __all__ = [
 
 #: Parameters per Gaussian, in packed order: mean x, y, z, log scale, opacity logit, r, g, b.
 N_PARAMS = 8
-#: Distinct per-slot second-moment sums (see :func:`_moment_layout`).
-_N_MOMENTS = 15
 #: Default number of views per compiled, vmapped chunk.
 DEFAULT_CHUNK = 4
 
@@ -112,27 +111,30 @@ def unpack_parameters(values: Float[Array, "n 8"], like: Gaussians) -> Gaussians
 
 
 # ---------------------------------------------------------------------------------- per-slot moments
-def _moment_layout(depth_weight):
-    """Index (8, 8) into the 15 moments plus a zero column (index 15), and the scale per entry.
+#: Basis pairs ``(i, j)`` over ``(dx, dy, d^2, 1)`` (that is u, v, r, o) whose moments reach the diagonal.
+_GEO_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2), (3, 3))
 
-    Moments: 0-9 the upper triangle of ``sum A2 dA_i dA_j`` (i <= j, row-major); 10 + i
-    ``depth_weight * sum a_D w dA_i``; 14 ``sum w^2``. The color-geometry cross moments are left
-    out (zero column): no parameter moves both a color and (u, v, r, o, z), so they never reach
-    ``diag(J^T M J)``.
+
+def _moment_layout(depth_weight, with_depth: bool):
+    """Index (8, 8) of ``M`` into the moments plus a zero column (the last), and the scale per entry.
+
+    Moments: 0-6 ``sum A2 dA_i dA_j`` for :data:`_GEO_PAIRS`; then ``sum w^2``; with depth, 8 + i
+    ``depth_weight * sum a_D w dA_i`` for i in (u, v, r). Entries that never reach
+    ``diag(J^T M J)`` are left out (zero column): no parameter moves both a color and the
+    geometry, nor both the opacity and (u, v, r, z).
     """
-    idx = np.full((N_PARAMS, N_PARAMS), _N_MOMENTS, np.int32)
-    k = 0
-    for i in range(4):
-        for j in range(i, 4):
-            idx[i, j] = idx[j, i] = k
-            k += 1
+    n_moments = 11 if with_depth else 8
+    idx = np.full((N_PARAMS, N_PARAMS), n_moments, np.int32)
+    for k, (i, j) in enumerate(_GEO_PAIRS):
+        idx[i, j] = idx[j, i] = k
     for c in range(3):
-        idx[4 + c, 4 + c] = 14
-    for i in range(4):
-        idx[i, 7] = idx[7, i] = 10 + i
-    idx[7, 7] = 14
+        idx[4 + c, 4 + c] = 7
+    if with_depth:
+        for i in range(3):
+            idx[i, 7] = idx[7, i] = 8 + i
+        idx[7, 7] = 7
     scale = jnp.ones((N_PARAMS, N_PARAMS)).at[7, 7].set(depth_weight)
-    return idx, scale
+    return idx, scale, n_moments
 
 
 #: Slots per chunk of the forward pass and of the moment pass of a Fisher diagonal (measured; the
@@ -142,7 +144,7 @@ REVERSE_CHUNK = 8
 
 
 def _moment_slot_fn(n_feat: int, depth_weight):
-    """The reverse-traversal reduction: 15 pixel sums of second moments per slot.
+    """The reverse-traversal reduction: 8 pixel sums of second moments per slot (11 with depth).
 
     ``d alpha / d (u, v, r, o) = G (o dx / r^2, o dy / r^2, o d^2 / r^3, 1)`` with ``G`` the unclamped
     Gaussian falloff (0 where alpha is clamped or not composited), so the pixel sums are taken over
@@ -165,26 +167,16 @@ def _moment_slot_fn(n_feat: int, depth_weight):
         if n_feat == 4:
             a2 = a2 + depth_weight * (a[3] * a[3])
         e = a2 * g * g
-        ex, ey, ed = e * dx, e * dy, e * d2
-        geo = [ex * dx, ex * dy, ex * d2, ex, ey * dy, ey * d2, ey, ed * d2, ed, e]
-        geo = [jnp.sum(x, 1) for x in geo]  # upper triangle over the basis (dx, dy, d2, 1)
-        cross = []
-        if n_feat == 4:
-            q = depth_weight * (a[3] * (w * g))
-            cross = [jnp.sum(q * dx, 1), jnp.sum(q * dy, 1), jnp.sum(q * d2, 1), jnp.sum(q, 1)]
+        basis = (dx, dy, d2)
+        geo = [jnp.sum(e * basis[i] * basis[j], 1) for i, j in _GEO_PAIRS[:-1]] + [jnp.sum(e, 1)]
         o, r = s.opacity, s.radius
         k_uv = o / (r * r)
         kk = (k_uv, k_uv, k_uv / r, jnp.ones_like(o))
-        rows, t = [], 0
-        for i in range(4):
-            for j in range(i, 4):
-                rows.append(geo[t] * (kk[i] * kk[j]))
-                t += 1
-        if n_feat == 4:
-            rows += [cross[i] * kk[i] for i in range(4)]
-        else:
-            rows += [jnp.zeros_like(o)] * 4
+        rows = [m * (kk[i] * kk[j]) for m, (i, j) in zip(geo, _GEO_PAIRS)]
         rows.append(jnp.sum(w * w, 1))
+        if n_feat == 4:
+            q = depth_weight * (a[3] * (w * g))
+            rows += [jnp.sum(q * basis[i], 1) * kk[i] for i in range(3)]
         after = tuple(after[k] + ctx.weight * vals[k][:, None] for k in range(n_feat))
         return jnp.stack(rows, -1), after
 
@@ -213,8 +205,8 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, _N_MOMENTS, chunk=REVERSE_CHUNK)
-    idx, scale = _moment_layout(dw)
+    idx, scale, n_moments = _moment_layout(dw, with_depth)
+    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, n_moments, chunk=REVERSE_CHUNK)
     rows = jnp.concatenate([rows, jnp.zeros_like(rows[:, :1])], -1)
     moments = rows[:, idx] * scale.astype(dtype)  # (N, 8, 8)
 
@@ -229,20 +221,21 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
 # ---------------------------------------------------------------------------------- contracted scores
 #: Slots per chunk of the contracted score pass (its slot function is lighter than the moment pass's).
 SCORE_CHUNK = 16
-#: Columns of the per-Gaussian score coefficients (10 geometric, 1 color, 5 depth).
-_N_COEF = 16
+#: Columns of the per-Gaussian score coefficients (7 geometric, 1 color, 4 depth).
+_N_COEF = 12
 
 
 def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_weight):
-    """Per-Gaussian coefficients of the contracted score ``sum_j (d out / d w_j)^2 inv_j`` (n, 16).
+    """Per-Gaussian coefficients of the contracted score ``sum_j (d out / d w_j)^2 inv_j`` (n, 12).
 
     With ``Q = J diag(inv) J^T`` over the image-space values ``theta = (u, v, r, o, c, z)`` and
     ``d alpha / d (u, v, r, o) = G K b`` (``K = diag(o/r^2, o/r^2, o/r^3, 1)``, pixel basis
     ``b = (dx, dy, d^2, 1)``), a slot's score at a pixel is
     ``A2 G^2 b^T (K Q_geo K) b + w^2 sum_c Q_cc + dw (2 w G a_D b.(K Q_geo,z) + w^2 Q_zz)`` with
-    ``A2 = sum_c a_c^2 + dw a_D^2``. Colors and geometry do not mix in ``Q`` (u, v, r, o, z do
-    not depend on rgb). Columns: the 10 Horner coefficients of ``b^T M b`` (off-diagonal terms
-    doubled), ``sum_c Q_cc``, then ``2 dw K Q_geo,z`` (4) and ``dw Q_zz``.
+    ``A2 = sum_c a_c^2 + dw a_D^2``. ``Q`` does not mix colors with geometry, nor the opacity
+    with (u, v, r, z): no parameter moves both. Columns: the 7 coefficients of ``b^T M b`` over
+    :data:`_GEO_PAIRS` (off-diagonal terms doubled), ``sum_c Q_cc``, then ``2 dw K Q_(u,v,r),z``
+    (3) and ``dw Q_zz``.
     """
     dtype = gaussians.dtype
     cam_args = tuple(x.astype(dtype) for x in (camera.rotation, camera.translation, camera.fx, camera.fy, camera.cx, camera.cy))
@@ -255,10 +248,9 @@ def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_w
     r = jnp.where(proj.valid, proj.radius, 1.0)
     o = proj.opacity
     kk = (o / (r * r), o / (r * r), o / (r * r * r), jnp.ones_like(o))
-    m = {(i, j): q(i, j) * kk[i] * kk[j] for i in range(4) for j in range(i, 4)}
-    cols = [m[0, 0], 2 * m[0, 1], 2 * m[0, 2], 2 * m[0, 3], m[1, 1], 2 * m[1, 2], 2 * m[1, 3], m[2, 2], 2 * m[2, 3], m[3, 3]]
+    cols = [q(i, j) * kk[i] * kk[j] * (1.0 if i == j else 2.0) for i, j in _GEO_PAIRS]
     cols.append(q(4, 4) + q(5, 5) + q(6, 6))
-    cols += [2 * depth_weight * q(i, 7) * kk[i] for i in range(4)]
+    cols += [2 * depth_weight * q(i, 7) * kk[i] for i in range(3)]
     cols.append(depth_weight * q(7, 7))
     return jnp.stack(cols, -1)
 
@@ -268,20 +260,19 @@ def _score_slot_fn(n_feat: int, depth_weight):
 
     def slot_fn(ctx: SlotContext, after):
         s = ctx.slot
-        vals = s.features  # (n_feat + 16, t): r, g, b[, z], coefficients
+        vals = s.features  # (n_feat + 12, t): r, g, b[, z], coefficients
         c = [x[:, None] for x in vals[n_feat:]]
         a = [vals[k][:, None] * ctx.trans - after[k] * ctx.inv_one_minus for k in range(n_feat)]
         w, g = ctx.weight, ctx.dalpha_dtheta[3]
         dx, dy = s.dx, s.dy
         d2 = dx * dx + dy * dy
-        quad = dx * (c[0] * dx + c[1] * dy + c[2] * d2 + c[3]) + dy * (c[4] * dy + c[5] * d2 + c[6])
-        quad = quad + d2 * (c[7] * d2 + c[8]) + c[9]
+        quad = dx * (c[0] * dx + c[1] * dy + c[2] * d2) + dy * (c[3] * dy + c[4] * d2) + d2 * (c[5] * d2) + c[6]
         a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
         ww = w * w
-        score = ww * c[10]
+        score = ww * c[7]
         if n_feat == 4:  # the depth term (dw folded into the coefficients)
             a2 = a2 + depth_weight * (a[3] * a[3])
-            score = score + w * g * a[3] * (c[11] * dx + c[12] * dy + c[13] * d2 + c[14]) + ww * c[15]
+            score = score + w * g * a[3] * (c[8] * dx + c[9] * dy + c[10] * d2) + ww * c[11]
         score = score + a2 * (g * g) * quad
         after = tuple(after[k] + w * vals[k][:, None] for k in range(n_feat))
         return jnp.sum(score, 1)[:, None], after
@@ -293,7 +284,7 @@ def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_c
     """Each Gaussian's share ``sum_{j of i} H(x)_j inv_j`` of one view's score (N,), traceable.
 
     The same traversals as :func:`_view_hessian`, but every slot's derivatives are contracted with
-    the gathered weights ``inv`` at once, so a slot costs one pixel sum instead of 15.
+    the gathered weights ``inv`` at once, so a slot costs one pixel sum instead of 8 (11 with depth).
     """
     dtype = gaussians.dtype
     proj = project(gaussians, camera)
