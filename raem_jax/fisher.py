@@ -397,6 +397,16 @@ def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args) -> list:
     return outs
 
 
+def _one_view_args(fn: str, gaussians, camera, depth_weight, pair_capacity):
+    """Checked arguments of a one-view function: the canonical camera, depth weight, pair capacity."""
+    _check_gaussians(fn, gaussians)
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise ValueError(f"{fn}: expected one unbatched Camera (use accumulate / eig_scores for batches)")
+    dw = _check_depth_weight(fn, depth_weight)
+    camera = canonical_camera(camera, gaussians.dtype)
+    return camera, dw, _resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
+
+
 def kept_gaussians(gaussians: Gaussians, mask, *, fn: str = "eig") -> Float[Array, " n"]:
     """Float 0/1 weight of the Gaussians a score sums over: active and, if given, in ``mask`` (N,)."""
     keep = gaussians.mask
@@ -430,13 +440,7 @@ def view_fisher_diagonal(
     Returns a ``gaussians``-shaped pytree (``active`` passed through; inactive slots 0). One
     unbatched camera; use :func:`accumulate` or :func:`eig_scores` for many.
     """
-    fn = "view_fisher_diagonal"
-    _check_gaussians(fn, gaussians)
-    if not isinstance(camera, Camera) or camera.batch_shape:
-        raise ValueError(f"{fn}: expected one unbatched Camera (use accumulate / eig_scores for batches)")
-    dw = _check_depth_weight(fn, depth_weight)
-    camera = canonical_camera(camera, gaussians.dtype)
-    cap = _resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
+    camera, dw, cap = _one_view_args("view_fisher_diagonal", gaussians, camera, depth_weight, pair_capacity)
     h = _view_hessian_jit(gaussians, camera, dw, cap, dw > 0)
     return unpack_parameters(h, gaussians)
 
@@ -505,14 +509,8 @@ def eig_per_gaussian(
     pair_capacity: int | None = None,
 ) -> Float[Array, " n"]:
     """Each Gaussian's share ``sum_{j of i} H(x)_j / (H_train_j + lambda)`` of one view's EIG."""
-    fn = "eig_per_gaussian"
-    _check_gaussians(fn, gaussians)
-    _check_lam(fn, lam)
-    if not isinstance(camera, Camera) or camera.batch_shape:
-        raise ValueError(f"{fn}: expected one unbatched Camera")
-    dw = _check_depth_weight(fn, depth_weight)
-    camera = canonical_camera(camera, gaussians.dtype)
-    cap = _resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
+    _check_lam("eig_per_gaussian", lam)
+    camera, dw, cap = _one_view_args("eig_per_gaussian", gaussians, camera, depth_weight, pair_capacity)
     inv = _inverse_weights(gaussians, h_train, lam, None)
     return _view_scores_jit(gaussians, camera, inv, dw, cap, dw > 0)
 
