@@ -28,11 +28,10 @@ scattered into the slot's Gaussian. Then ``H_i = diag(J_i^T M_i J_i)`` with ``J_
 d (mean, log_scale, logit, rgb)`` (8 x 8, :func:`jax.jacfwd` of the per-Gaussian projection). Only
 active Gaussians in front of the camera reach a tile list; every other one gets 0.
 
-**Scores without diagonals.** :func:`eig_scores` never forms ``H(x)``: every slot's derivatives
-are contracted with its Gaussian's gathered ``1 / (H_train + lambda)`` through
-``Q = J diag(inv) J^T`` (12 numbers per Gaussian and view, :func:`_score_coefficients`), so the
-reverse traversal reduces one number per slot instead of 8 and nothing is summed back per
-parameter.
+**Scores without diagonals.** :func:`eig_scores` never forms ``H(x)``: every slot's moments are
+contracted with its Gaussian's gathered ``1 / (H_train + lambda)`` through
+``Q = J diag(inv) J^T`` (one weight per moment, :func:`_score_coefficients`), so one number per
+slot is summed back instead of 8 and no ``J^T M J`` is formed per Gaussian and view.
 
 **Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
 split it into chunks of ``chunk`` views (the last chunk padded by repeating its last view, whose
@@ -116,25 +115,22 @@ _GEO_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2), (3, 3))
 
 
 def _moment_layout(depth_weight, with_depth: bool):
-    """Index (8, 8) of ``M`` into the moments plus a zero column (the last), and the scale per entry.
+    """How many moments a slot reduces, and the entries ``(theta, theta', moment, scale)`` of ``M`` they fill.
 
-    Moments: 0-6 ``sum A2 dA_i dA_j`` for :data:`_GEO_PAIRS`; then ``sum w^2``; with depth, 8 + i
+    Moments: 0-6 ``sum A2 dA_i dA_j`` for :data:`_GEO_PAIRS`; 7 ``sum w^2``; with depth, 8 + i
     ``depth_weight * sum a_D w dA_i`` for i in (u, v, r). Entries that never reach
-    ``diag(J^T M J)`` are left out (zero column): no parameter moves both a color and the
-    geometry, nor both the opacity and (u, v, r, z).
+    ``diag(J^T M J)`` are left out: no parameter moves both a color and the geometry, nor both
+    the opacity and (u, v, r, z). ``M`` is symmetric: off-diagonal entries are listed both ways.
     """
-    n_moments = 11 if with_depth else 8
-    idx = np.full((N_PARAMS, N_PARAMS), n_moments, np.int32)
+    entries = []
     for k, (i, j) in enumerate(_GEO_PAIRS):
-        idx[i, j] = idx[j, i] = k
-    for c in range(3):
-        idx[4 + c, 4 + c] = 7
+        entries += [(i, j, k, 1.0)] + ([(j, i, k, 1.0)] if i != j else [])
+    entries += [(4 + c, 4 + c, 7, 1.0) for c in range(3)]
     if with_depth:
         for i in range(3):
-            idx[i, 7] = idx[7, i] = 8 + i
-        idx[7, 7] = 7
-    scale = jnp.ones((N_PARAMS, N_PARAMS)).at[7, 7].set(depth_weight)
-    return idx, scale, n_moments
+            entries += [(i, 7, 8 + i, 1.0), (7, i, 8 + i, 1.0)]
+        entries.append((7, 7, 7, depth_weight))
+    return (11 if with_depth else 8), entries
 
 
 #: Slots per chunk of the forward pass and of the moment pass of a Fisher diagonal (measured; the
@@ -143,7 +139,7 @@ FORWARD_CHUNK = 8
 REVERSE_CHUNK = 8
 
 
-def _moment_slot_fn(n_feat: int, depth_weight):
+def _moment_slot_fn(n_feat: int, depth_weight, contract: bool = False):
     """The reverse-traversal reduction: 8 pixel sums of second moments per slot (11 with depth).
 
     ``d alpha / d (u, v, r, o) = G (o dx / r^2, o dy / r^2, o d^2 / r^3, 1)`` with ``G`` the unclamped
@@ -151,12 +147,13 @@ def _moment_slot_fn(n_feat: int, depth_weight):
     the basis ``(dx, dy, d^2, 1)`` and the per-slot constants applied after the reduction.
     ``d out_k / d alpha`` needs no masking: it only enters multiplied by ``G`` or ``w``, both 0
     where the slot is not composited (nor outside the image, in a partial tile). The carry holds
-    the features composited behind the slot.
+    the features composited behind the slot. With ``contract``, the features also hold every
+    Gaussian's moment weights (:func:`_score_coefficients`) and a slot's row is its weighted sum.
     """
 
     def slot_fn(ctx: SlotContext, after):
         s = ctx.slot
-        vals = s.features  # (F, t): r, g, b[, z]
+        vals = s.features  # (F, t): r, g, b[, z][, moment weights]
         inv_om = ctx.inv_one_minus
         a = [vals[k][:, None] * ctx.trans - after[k] * inv_om for k in range(n_feat)]  # d out_k / d alpha
         w = ctx.weight
@@ -178,6 +175,8 @@ def _moment_slot_fn(n_feat: int, depth_weight):
             q = depth_weight * (a[3] * (w * g))
             rows += [jnp.sum(q * basis[i], 1) * kk[i] for i in range(3)]
         after = tuple(after[k] + ctx.weight * vals[k][:, None] for k in range(n_feat))
+        if contract:
+            return sum(m * c for m, c in zip(rows, vals[n_feat:]))[:, None], after
         return jnp.stack(rows, -1), after
 
     return slot_fn
@@ -205,86 +204,44 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    idx, scale, n_moments = _moment_layout(dw, with_depth)
+    n_moments, entries = _moment_layout(dw, with_depth)
     rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, n_moments, chunk=REVERSE_CHUNK)
-    rows = jnp.concatenate([rows, jnp.zeros_like(rows[:, :1])], -1)
-    moments = rows[:, idx] * scale.astype(dtype)  # (N, 8, 8)
-
-    cam_args = tuple(x.astype(dtype) for x in (camera.rotation, camera.translation, camera.fx, camera.fy, camera.cx, camera.cy))
-    params = pack_parameters(gaussians)
-    jac = jax.vmap(jax.jacfwd(_theta), in_axes=(0,) + (None,) * 6)(params, *cam_args)  # (N, theta, param)
-    jac = jnp.where(proj.valid[:, None, None], jac, 0.0)
-    h = jnp.einsum("nij,nik,nkj->nj", jac, moments, jac)
+    # H_j = sum over the layout's entries (theta, theta', k) of scale * M_k J_(theta j) J_(theta' j)
+    jac = _image_jacobian(gaussians, camera, proj)
+    h = sum(c * rows[:, k, None] * jac[:, i] * jac[:, j] for i, j, k, c in entries)
     return jnp.where(proj.valid[:, None], h, 0.0)
 
 
-# ---------------------------------------------------------------------------------- contracted scores
-#: Slots per chunk of the contracted score pass (its slot function is lighter than the moment pass's).
-SCORE_CHUNK = 16
-#: Columns of the per-Gaussian score coefficients (7 geometric, 1 color, 4 depth).
-_N_COEF = 12
-
-
-def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_weight):
-    """Per-Gaussian coefficients of the contracted score ``sum_j (d out / d w_j)^2 inv_j`` (n, 12).
-
-    With ``Q = J diag(inv) J^T`` over the image-space values ``theta = (u, v, r, o, c, z)`` and
-    ``d alpha / d (u, v, r, o) = G K b`` (``K = diag(o/r^2, o/r^2, o/r^3, 1)``, pixel basis
-    ``b = (dx, dy, d^2, 1)``), a slot's score at a pixel is
-    ``A2 G^2 b^T (K Q_geo K) b + w^2 sum_c Q_cc + dw (2 w G a_D b.(K Q_geo,z) + w^2 Q_zz)`` with
-    ``A2 = sum_c a_c^2 + dw a_D^2``. ``Q`` does not mix colors with geometry, nor the opacity
-    with (u, v, r, z): no parameter moves both. Columns: the 7 coefficients of ``b^T M b`` over
-    :data:`_GEO_PAIRS` (off-diagonal terms doubled), ``sum_c Q_cc``, then ``2 dw K Q_(u,v,r),z``
-    (3) and ``dw Q_zz``.
-    """
+def _image_jacobian(gaussians: Gaussians, camera: Camera, proj) -> Float[Array, "n 8 8"]:
+    """``d theta / d w`` per Gaussian (theta = (u, v, r, o, c, z), w the 8 packed parameters); 0 if culled."""
     dtype = gaussians.dtype
     cam_args = tuple(x.astype(dtype) for x in (camera.rotation, camera.translation, camera.fx, camera.fy, camera.cx, camera.cy))
     jac = jax.vmap(jax.jacfwd(_theta), in_axes=(0,) + (None,) * 6)(pack_parameters(gaussians), *cam_args)
-    jac = jnp.where(proj.valid[:, None, None], jac, 0.0)  # (n, theta, param)
+    return jnp.where(proj.valid[:, None, None], jac, 0.0)
 
-    def q(i, j):
-        return jnp.sum(jac[:, i] * jac[:, j] * inv, -1)
 
-    r = jnp.where(proj.valid, proj.radius, 1.0)
-    o = proj.opacity
-    kk = (o / (r * r), o / (r * r), o / (r * r * r), jnp.ones_like(o))
-    cols = [q(i, j) * kk[i] * kk[j] * (1.0 if i == j else 2.0) for i, j in _GEO_PAIRS]
-    cols.append(q(4, 4) + q(5, 5) + q(6, 6))
-    cols += [2 * depth_weight * q(i, 7) * kk[i] for i in range(3)]
-    cols.append(depth_weight * q(7, 7))
+# ---------------------------------------------------------------------------------- contracted scores
+def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_weight, with_depth: bool):
+    """Per-Gaussian weights of the slot moments in the score ``sum_j H(x)_j inv_j`` (n, moments).
+
+    ``sum_j inv_j H_j = sum_(theta, theta') M_(theta theta') Q_(theta theta')`` with
+    ``Q = J diag(inv) J^T``, so each moment of :func:`_moment_layout` weighs the sum of the
+    ``Q`` entries it stands for (times their depth scale).
+    """
+    jac = _image_jacobian(gaussians, camera, proj)
+    n_moments, entries = _moment_layout(depth_weight, with_depth)
+    cols = [jnp.zeros(jac.shape[0], gaussians.dtype) for _ in range(n_moments)]
+    for i, j, k, c in entries:
+        cols[k] = cols[k] + c * jnp.sum(jac[:, i] * jac[:, j] * inv, -1)
     return jnp.stack(cols, -1)
-
-
-def _score_slot_fn(n_feat: int, depth_weight):
-    """Reverse-traversal reduction of the contracted score: one pixel sum per slot (no moments)."""
-
-    def slot_fn(ctx: SlotContext, after):
-        s = ctx.slot
-        vals = s.features  # (n_feat + 12, t): r, g, b[, z], coefficients
-        c = [x[:, None] for x in vals[n_feat:]]
-        a = [vals[k][:, None] * ctx.trans - after[k] * ctx.inv_one_minus for k in range(n_feat)]
-        w, g = ctx.weight, ctx.dalpha_dtheta[3]
-        dx, dy = s.dx, s.dy
-        d2 = dx * dx + dy * dy
-        quad = dx * (c[0] * dx + c[1] * dy + c[2] * d2) + dy * (c[3] * dy + c[4] * d2) + d2 * (c[5] * d2) + c[6]
-        a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
-        ww = w * w
-        score = ww * c[7]
-        if n_feat == 4:  # the depth term (dw folded into the coefficients)
-            a2 = a2 + depth_weight * (a[3] * a[3])
-            score = score + w * g * a[3] * (c[8] * dx + c[9] * dy + c[10] * d2) + ww * c[11]
-        score = score + a2 * (g * g) * quad
-        after = tuple(after[k] + w * vals[k][:, None] for k in range(n_feat))
-        return jnp.sum(score, 1)[:, None], after
-
-    return slot_fn
 
 
 def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_cap: int, with_depth: bool):
     """Each Gaussian's share ``sum_{j of i} H(x)_j inv_j`` of one view's score (N,), traceable.
 
-    The same traversals as :func:`_view_hessian`, but every slot's derivatives are contracted with
-    the gathered weights ``inv`` at once, so a slot costs one pixel sum instead of 8 (11 with depth).
+    The traversals of :func:`_view_hessian`, but every slot's moments are contracted with its
+    Gaussian's gathered weights (:func:`_score_coefficients`) before they are summed back, so
+    one number per slot reaches the Gaussian and no ``J^T M J`` is formed.
     """
     dtype = gaussians.dtype
     proj = project(gaussians, camera)
@@ -293,10 +250,11 @@ def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_c
     n_feat = feats.shape[1]
     _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
-    coef = _score_coefficients(gaussians, camera, proj, inv.astype(dtype), dw)
+    coef = _score_coefficients(gaussians, camera, proj, inv.astype(dtype), dw, with_depth)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
+    slot_fn = _moment_slot_fn(n_feat, dw, contract=True)
     table = jnp.concatenate([feats, coef], -1)
-    rows = reverse_traversal(proj, table, bins, trav, _score_slot_fn(n_feat, dw), after0, 1, chunk=SCORE_CHUNK)
+    rows = reverse_traversal(proj, table, bins, trav, slot_fn, after0, 1, chunk=REVERSE_CHUNK)
     return jnp.where(proj.valid, rows[:, 0], 0.0)
 
 
