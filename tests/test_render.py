@@ -16,6 +16,7 @@ from raem_jax.render import (
     project,
     render,
     render_features,
+    sort_keys,
 )
 
 
@@ -300,19 +301,33 @@ def test_inactive_slots_are_ignored():
     np.testing.assert_allclose(render(pruned, cam).rgb, render(sub, cam).rgb, atol=1e-12)
 
 
-def test_vmap_over_cameras_equals_loop():
+@pytest.mark.parametrize("tile_capacity", [None, 5])
+def test_vmap_over_cameras_equals_loop(tile_capacity):
     rng = np.random.default_rng(3)
     g = random_scene(rng, 60)
     cams = [rotated_camera(32, 32, s) for s in range(3)]
     stacked = stack_cameras(cams)
     cap = pair_capacity(g, stacked)
-    batched = jax.vmap(lambda c: render(g, c, pair_capacity=cap))(stacked)
+    batched = jax.vmap(lambda c: render(g, c, tile_capacity=tile_capacity, pair_capacity=cap))(stacked)
     assert batched.rgb.shape == (3, 32, 32, 3) and batched.overflow.shape == (3,)
-    direct = render(g, stacked)
+    direct = render(g, stacked, tile_capacity=tile_capacity)
     for i, c in enumerate(cams):
-        one = render(g, c)
+        one = render(g, c, tile_capacity=tile_capacity)
         np.testing.assert_allclose(batched.rgb[i], one.rgb, atol=1e-12)
         np.testing.assert_allclose(direct.depth[i], one.depth, atol=1e-12)
+        assert int(batched.overflow[i]) == int(one.overflow)
+
+
+@pytest.mark.parametrize("n", [1, 7, 4096, 70_001])
+def test_sort_keys_equals_numpy_under_jit_and_vmap(n):
+    """The renderer's sort (a NumPy callback on the CPU backend) sorts like np.sort, sentinels included."""
+    rng = np.random.default_rng(n)
+    keys = rng.integers(0, 2**32, (3, n), dtype=np.uint64).astype(np.uint32)
+    keys[:, : n // 3] = 2**32 - 1  # the unused-slot sentinel
+    one = jax.jit(sort_keys)(jnp.asarray(keys[0]))
+    np.testing.assert_array_equal(one, np.sort(keys[0]))
+    batched = jax.jit(jax.vmap(sort_keys))(jnp.asarray(keys))
+    np.testing.assert_array_equal(batched, np.sort(keys, axis=-1))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
