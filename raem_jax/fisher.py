@@ -193,23 +193,37 @@ def _theta(p, rot, trans, fx, fy, cx, cy):
     return jnp.stack([u, v, r, o, p[5], p[6], p[7], z])
 
 
-def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool):
-    """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched)."""
+def _slot_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, inv=None):
+    """One view's projection and per-Gaussian moment sums (N, moments), or with ``inv`` its score shares (N, 1).
+
+    A forward traversal records every pixel's final transmittance; the reverse traversal reduces
+    the slot moments of :func:`_moment_slot_fn`, contracted with :func:`_score_coefficients` when
+    ``inv`` (``1 / (H_train + lambda)`` per packed parameter) is given. Traceable, ``camera`` unbatched.
+    """
     dtype = gaussians.dtype
     proj = project(gaussians, camera)
     bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
-    feats = [gaussians.rgb] + ([proj.depth[:, None]] if with_depth else [])
-    feats = jnp.concatenate(feats, -1)
+    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
     n_feat = feats.shape[1]
     _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
     after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    n_moments, entries = _moment_layout(dw, with_depth)
-    rows = reverse_traversal(proj, feats, bins, trav, _moment_slot_fn(n_feat, dw), after0, n_moments, chunk=REVERSE_CHUNK)
+    if inv is None:
+        n_out, table, slot_fn = _moment_layout(dw, with_depth)[0], feats, _moment_slot_fn(n_feat, dw)
+    else:
+        coef = _score_coefficients(gaussians, camera, proj, inv.astype(dtype), dw, with_depth)
+        n_out, table, slot_fn = 1, jnp.concatenate([feats, coef], -1), _moment_slot_fn(n_feat, dw, contract=True)
+    rows = reverse_traversal(proj, table, bins, trav, slot_fn, after0, n_out, chunk=REVERSE_CHUNK)
+    return proj, jnp.where(proj.valid[:, None], rows, 0.0)
+
+
+def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool):
+    """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched)."""
+    proj, rows = _slot_moments(gaussians, camera, depth_weight, pair_cap, with_depth)
     # H_j = sum over the layout's entries (theta, theta', k) of scale * M_k J_(theta j) J_(theta' j)
     jac = _image_jacobian(gaussians, camera, proj)
-    h = sum(c * rows[:, k, None] * jac[:, i] * jac[:, j] for i, j, k, c in entries)
-    return jnp.where(proj.valid[:, None], h, 0.0)
+    entries = _moment_layout(jnp.asarray(depth_weight, gaussians.dtype), with_depth)[1]
+    return sum(c * rows[:, k, None] * jac[:, i] * jac[:, j] for i, j, k, c in entries)
 
 
 def _image_jacobian(gaussians: Gaussians, camera: Camera, proj) -> Float[Array, "n 8 8"]:
@@ -239,23 +253,10 @@ def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_w
 def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_cap: int, with_depth: bool):
     """Each Gaussian's share ``sum_{j of i} H(x)_j inv_j`` of one view's score (N,), traceable.
 
-    The traversals of :func:`_view_hessian`, but every slot's moments are contracted with its
-    Gaussian's gathered weights (:func:`_score_coefficients`) before they are summed back, so
-    one number per slot reaches the Gaussian and no ``J^T M J`` is formed.
+    Every slot's moments are contracted with its Gaussian's gathered weights before they are
+    summed back, so one number per slot reaches the Gaussian and no ``J^T M J`` is formed.
     """
-    dtype = gaussians.dtype
-    proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
-    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
-    n_feat = feats.shape[1]
-    _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
-    dw = jnp.asarray(depth_weight, dtype)
-    coef = _score_coefficients(gaussians, camera, proj, inv.astype(dtype), dw, with_depth)
-    after0 = tuple(jnp.zeros_like(trav.transmittance) for _ in range(n_feat))
-    slot_fn = _moment_slot_fn(n_feat, dw, contract=True)
-    table = jnp.concatenate([feats, coef], -1)
-    rows = reverse_traversal(proj, table, bins, trav, slot_fn, after0, 1, chunk=REVERSE_CHUNK)
-    return jnp.where(proj.valid, rows[:, 0], 0.0)
+    return _slot_moments(gaussians, camera, depth_weight, pair_cap, with_depth, inv)[1][:, 0]
 
 
 @functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
