@@ -35,7 +35,7 @@ slot is summed back instead of 8 and no ``J^T M J`` is formed per Gaussian and v
 
 **Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
 split it into chunks of ``chunk`` views (the last chunk padded by repeating its last view, whose
-results are dropped) and run one jit-compiled, vmapped function per chunk: one compilation per
+results are dropped) and run one jit-compiled function per chunk (``lax.map`` over its views): one compilation per
 chunk size and pair capacity, whatever the number of views. The pair capacity (static size of the
 tile lists) is computed once for all the views. ``scale < 1`` scores every candidate at a lower
 resolution (:meth:`Camera.scaled`); the diagonal is a pixel sum, so only the ranking matters there
@@ -79,7 +79,7 @@ __all__ = [
 
 #: Parameters per Gaussian, in packed order: mean x, y, z, log scale, opacity logit, r, g, b.
 N_PARAMS = 8
-#: Default number of views per compiled, vmapped chunk.
+#: Default number of views per compiled chunk.
 DEFAULT_CHUNK = 4
 
 

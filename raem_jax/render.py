@@ -8,9 +8,9 @@ The renderer has three stages, each a pure function:
 2. :func:`bin_tiles` assigns splats to the tiles their square of half-width
    ``r sqrt(2 ln(255 o))`` overlaps and sorts every tile's list front to back. Lists live in one
    flat array of (tile, depth-rank) keys, so a tile's list may be of any length; its size, the
-   *pair capacity*, is a static shape (see :func:`pair_capacity`). Capped renders use SPEC 4's
-   16 x 16 tiles; complete renders, which do not depend on the tiling, use 8 x 8 tiles
-   (:data:`FINE_TILE`), whose shorter lists cost less per pixel.
+   *pair capacity*, is a static shape (see :func:`pair_capacity`). Renders use 8 x 8 tiles
+   (:data:`FINE_TILE`), whose shorter lists cost less per pixel; a capped render cuts each of
+   them where SPEC 4's truncated 16 x 16 list ends, so its image is that of the 16 x 16 tiles.
 3. :func:`composite` blends per-splat features front to back for every pixel of a block of tiles
    at once, scanning the tile lists slot by slot in chunks until every pixel has ended (the 1e-4
    transmittance rule) or the lists are exhausted; tiles are sorted by list length into blocks
