@@ -25,13 +25,17 @@ diagonal needs (11 with depth: the (u, v, r) block, the opacity term, the (u, v,
 terms and ``sum_p w^2``; no parameter moves both a color and the geometry, nor both the opacity
 and (u, v, r, z), so the other terms never reach it),
 scattered into the slot's Gaussian. Then ``H_i = diag(J_i^T M_i J_i)`` with ``J_i = d theta /
-d (mean, log_scale, logit, rgb)`` (8 x 8, :func:`jax.jacfwd` of the per-Gaussian projection). Only
+d (mean, log_scale, logit, rgb)`` (sparse, analytic: :func:`_image_jacobian`). Only
 active Gaussians in front of the camera reach a tile list; every other one gets 0.
 
-**Scores without diagonals.** :func:`eig_scores` never forms ``H(x)``: every slot's moments are
-contracted with its Gaussian's gathered ``1 / (H_train + lambda)`` through
-``Q = J diag(inv) J^T`` (one weight per moment, :func:`_score_coefficients`), so one number per
-slot is summed back instead of 8 and no ``J^T M J`` is formed per Gaussian and view.
+**Scores without diagonals.** :func:`eig_scores` never forms ``H(x)`` nor sums anything back to
+Gaussians: ``sum_j inv_j H_j = sum M_(theta theta') Q_(theta theta')`` with ``Q = J diag(inv) J^T``
+(``inv = 1 / (H_train + lambda)``, :func:`_score_coefficients`), so every slot's contribution is a
+density over its pixels. A first forward pass composites every pixel's final color ``C``; a
+second folds the densities into one per-pixel sum, each slot's ``d out / d alpha`` formed as
+``(sum_{j<i} w_j f_j + f_i T_i - C) / (1 - alpha)`` (:func:`_score_slot_fn`): two forward passes
+and no reverse one. :func:`eig_per_gaussian` keeps the per-Gaussian shares (reverse traversal,
+one contracted number per slot).
 
 **Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
 split it into chunks of ``chunk`` views (the last chunk padded by repeating its last view, whose
@@ -54,7 +58,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .render import (
+    ALPHA_MAX,
     FINE_TILE,
+    ForwardContext,
     SlotContext,
     bin_tiles,
     forward_traversal,
@@ -62,6 +68,7 @@ from .render import (
     project,
     render_features,
     reverse_traversal,
+    tiles_to_image,
 )
 from .camera import Camera, stack_cameras
 from .gaussians import Gaussians
@@ -137,6 +144,8 @@ def _moment_layout(depth_weight, with_depth: bool):
 #: moment pass's slot function is heavier than the VJP's, and prefers fewer unrolled slots).
 FORWARD_CHUNK = 8
 REVERSE_CHUNK = 8
+#: Slots per chunk of the score density pass (measured: 16 and 32 alike, 8 and 4 slower).
+SCORE_CHUNK = 16
 
 
 def _moment_slot_fn(n_feat: int, depth_weight, contract: bool = False):
@@ -182,17 +191,6 @@ def _moment_slot_fn(n_feat: int, depth_weight, contract: bool = False):
     return slot_fn
 
 
-def _theta(p, rot, trans, fx, fy, cx, cy):
-    """Image-space values (u, v, r, o, c_r, c_g, c_b, z) of one Gaussian from its 8 parameters."""
-    pc = rot @ p[:3] + trans
-    z = pc[2]
-    u = fx * pc[0] / z + cx
-    v = fy * pc[1] / z + cy
-    r = 0.5 * (fx + fy) * jnp.exp(p[3]) / z
-    o = jax.nn.sigmoid(p[4])
-    return jnp.stack([u, v, r, o, p[5], p[6], p[7], z])
-
-
 def _slot_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, inv=None):
     """One view's projection and per-Gaussian moment sums (N, moments), or with ``inv`` its score shares (N, 1).
 
@@ -221,17 +219,39 @@ def _view_hessian(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched)."""
     proj, rows = _slot_moments(gaussians, camera, depth_weight, pair_cap, with_depth)
     # H_j = sum over the layout's entries (theta, theta', k) of scale * M_k J_(theta j) J_(theta' j)
-    jac = _image_jacobian(gaussians, camera, proj)
+    jac = _image_jacobian(camera, proj)
     entries = _moment_layout(jnp.asarray(depth_weight, gaussians.dtype), with_depth)[1]
-    return sum(c * rows[:, k, None] * jac[:, i] * jac[:, j] for i, j, k, c in entries)
+    cols = []
+    for j in range(N_PARAMS):
+        terms = [c * rows[:, k] * jac[i][j] * jac[t][j] for i, t, k, c in entries if j in jac[i] and j in jac[t]]
+        cols.append(sum(terms))
+    return jnp.stack(cols, -1)
 
 
-def _image_jacobian(gaussians: Gaussians, camera: Camera, proj) -> Float[Array, "n 8 8"]:
-    """``d theta / d w`` per Gaussian (theta = (u, v, r, o, c, z), w the 8 packed parameters); 0 if culled."""
-    dtype = gaussians.dtype
-    cam_args = tuple(x.astype(dtype) for x in (camera.rotation, camera.translation, camera.fx, camera.fy, camera.cx, camera.cy))
-    jac = jax.vmap(jax.jacfwd(_theta), in_axes=(0,) + (None,) * 6)(pack_parameters(gaussians), *cam_args)
-    return jnp.where(proj.valid[:, None, None], jac, 0.0)
+def _image_jacobian(camera: Camera, proj) -> list[dict[int, Float[Array, " n"]]]:
+    """The nonzero entries of ``d theta / d w`` per Gaussian, analytically: ``jac[theta][j]`` (n,).
+
+    theta = (u, v, r, o, c_r, c_g, c_b, z), w the 8 packed parameters. With ``p_c = R mean + t``:
+    ``du/dp_c = fx / z (1, 0, -x / z)``, ``dv/dp_c = fy / z (0, 1, -y / z)``, ``dr/dp_c = -r / z
+    (0, 0, 1)``, ``dz/dp_c = (0, 0, 1)`` (times ``R`` for the mean), ``dr / d log_scale = r``,
+    ``do / d logit = o (1 - o)`` and the colors their own parameters. Culled Gaussians get 0.
+    """
+    dtype = proj.depth.dtype
+    rot = camera.rotation.astype(dtype)
+    valid = proj.valid.astype(dtype)
+    z = jnp.where(proj.valid, proj.depth, 1.0)
+    fx, fy = camera.fx.astype(dtype), camera.fy.astype(dtype)
+    x_z = jnp.where(proj.valid, (proj.uv[:, 0] - camera.cx.astype(dtype)) / fx, 0.0)  # x / z
+    y_z = jnp.where(proj.valid, (proj.uv[:, 1] - camera.cy.astype(dtype)) / fy, 0.0)
+    r = jnp.where(proj.valid, proj.radius, 0.0)
+    ku, kv, kr = valid * fx / z, valid * fy / z, -r / z
+    du = {m: ku * (rot[0, m] - x_z * rot[2, m]) for m in range(3)}
+    dv = {m: kv * (rot[1, m] - y_z * rot[2, m]) for m in range(3)}
+    dr = {m: kr * rot[2, m] for m in range(3)} | {3: r}
+    o = proj.opacity
+    dz = {m: valid * rot[2, m] for m in range(3)}
+    colors = [{5 + c: valid} for c in range(3)]
+    return [du, dv, dr, {4: valid * o * (1.0 - o)}] + colors + [dz]
 
 
 # ---------------------------------------------------------------------------------- contracted scores
@@ -242,11 +262,11 @@ def _score_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_w
     ``Q = J diag(inv) J^T``, so each moment of :func:`_moment_layout` weighs the sum of the
     ``Q`` entries it stands for (times their depth scale).
     """
-    jac = _image_jacobian(gaussians, camera, proj)
+    jac = _image_jacobian(camera, proj)
     n_moments, entries = _moment_layout(depth_weight, with_depth)
-    cols = [jnp.zeros(jac.shape[0], gaussians.dtype) for _ in range(n_moments)]
-    for i, j, k, c in entries:
-        cols[k] = cols[k] + c * jnp.sum(jac[:, i] * jac[:, j] * inv, -1)
+    cols = [jnp.zeros(proj.depth.shape, gaussians.dtype) for _ in range(n_moments)]
+    for i, t, k, c in entries:  # Q_(i t) = sum_j J_(i j) J_(t j) inv_j over the parameters both move
+        cols[k] = cols[k] + c * sum(jac[i][j] * jac[t][j] * inv[:, j] for j in jac[i] if j in jac[t])
     return jnp.stack(cols, -1)
 
 
@@ -259,10 +279,80 @@ def _view_scores(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_c
     return _slot_moments(gaussians, camera, depth_weight, pair_cap, with_depth, inv)[1][:, 0]
 
 
+def _score_weights(gaussians: Gaussians, camera: Camera, proj, inv, depth_weight, with_depth: bool):
+    """Per-Gaussian coefficients of a slot's score density over the pixel basis ``(dx, dy, d^2, 1)``.
+
+    Columns: the 7 :data:`_GEO_PAIRS` coefficients of ``P(dx, dy)`` (the moment weights times the
+    constants of ``d alpha / d (u, v, r, o)``), the ``w^2`` weight and, with depth, the 3 (u, v, r)
+    coefficients of the depth cross term (times ``depth_weight``).
+    """
+    coef = _score_coefficients(gaussians, camera, proj, inv, depth_weight, with_depth)
+    r = jnp.where(proj.valid, proj.radius, 1.0)
+    k_uv = proj.opacity / (r * r)
+    kk = (k_uv, k_uv, k_uv / r, jnp.ones_like(r))
+    cols = [coef[:, k] * kk[i] * kk[j] for k, (i, j) in enumerate(_GEO_PAIRS)] + [coef[:, 7]]
+    if with_depth:
+        cols += [depth_weight * coef[:, 8 + i] * kk[i] for i in range(3)]
+    return jnp.stack(cols, -1)
+
+
+def _score_slot_fn(n_feat: int, depth_weight):
+    """The second forward pass of a score: every slot's score density, folded per pixel.
+
+    With the pixel's final values ``C_k`` known (from a first pass), a slot's derivative of output
+    k is ``d out_k / d alpha = e_k / (1 - alpha)`` with ``e_k = sum_{j<i} w_j f_jk + f_ik T_i - C_k``
+    (minus the features composited behind it), so its score density is
+    ``(G / (1 - alpha))^2 P(dx, dy) sum_k e_k^2 + c_7 w^2`` (plus, with depth, the cross term
+    ``w G / (1 - alpha) L(dx, dy) e_D``), with ``P`` and ``L`` the contracted moment weights of
+    :func:`_score_weights`. Carry: ``(density sum, C_k...)``, the ``C_k`` unchanged.
+    """
+    channel = (1.0, 1.0, 1.0, depth_weight)
+
+    def slot_fn(ctx: ForwardContext, carry):
+        total, final = carry
+        s, trans, w = ctx.slot, ctx.trans, ctx.weight
+        vals = s.features
+        coef = [c[:, None] for c in vals[n_feat:]]
+        unclamped = ctx.composited & (s.opacity[:, None] * s.gauss < ALPHA_MAX)
+        q = jnp.where(unclamped, s.gauss / (1.0 - s.alpha), 0.0)  # d alpha / d o over (1 - alpha)
+        dx, dy = s.dx, s.dy
+        d2 = dx * dx + dy * dy
+        poly = coef[6] + dx * (coef[0] * dx + coef[1] * dy + coef[2] * d2) + dy * (coef[3] * dy + coef[4] * d2) + coef[5] * (d2 * d2)
+        e = [ctx.acc[k] + vals[k][:, None] * trans - final[k] for k in range(n_feat)]
+        e2 = sum(channel[k] * (e[k] * e[k]) for k in range(n_feat))
+        density = (q * q) * poly * e2 + coef[7] * (w * w)
+        if n_feat == 4:
+            density = density + (w * q) * (coef[8] * dx + coef[9] * dy + coef[10] * d2) * e[3]
+        return total + density, final
+
+    return slot_fn
+
+
+def _view_score(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_cap: int, with_depth: bool):
+    """One view's score ``sum_j H(x)_j inv_j`` in two forward traversals (traceable, unbatched).
+
+    The first composites the pixels' final color (and depth); the second folds every slot's score
+    density (:func:`_score_slot_fn`) into one per-pixel sum. Nothing is summed back to Gaussians
+    per slot and no reverse pass runs.
+    """
+    dtype = gaussians.dtype
+    proj = project(gaussians, camera)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
+    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
+    final, _, _ = forward_traversal(proj, feats, bins, record=False)
+    dw = jnp.asarray(depth_weight, dtype)
+    extra = _score_weights(gaussians, camera, proj, inv.astype(dtype), dw, with_depth)
+    carry = (jnp.zeros_like(final[0]), tuple(final))
+    _, _, (total, _) = forward_traversal(
+        proj, feats, bins, extra=extra, slot_fn=_score_slot_fn(feats.shape[1], dw), carry_init=carry, record=False, chunk=SCORE_CHUNK
+    )
+    return jnp.sum(tiles_to_image(total, bins, camera.width, camera.height))  # drops partial tiles' padding
+
+
 @functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
 def _chunk_scores(gaussians, cameras, inv, depth_weight, pair_cap, with_depth):
     """Scores (c,) of a fixed-size chunk of stacked views, one after the other (``lax.map``)."""
-    return jax.lax.map(lambda c: jnp.sum(_view_scores(gaussians, c, inv, depth_weight, pair_cap, with_depth)), cameras)
+    return jax.lax.map(lambda c: _view_score(gaussians, c, inv, depth_weight, pair_cap, with_depth), cameras)
 
 
 @functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))

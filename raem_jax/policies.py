@@ -34,7 +34,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from . import fisher
-from .render import FINE_TILE, bin_tiles, forward_traversal, project, tiles_to_image
+from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, tiles_to_image
 from . import risk
 from .camera import Camera
 from .gaussians import Gaussians
@@ -125,8 +125,14 @@ def _entropy_image(gaussians: Gaussians, camera: Camera, keep, pair_cap: int):
     """Ray entropy of the normalized weights of the ``keep``-weighted Gaussians, (h, w)."""
     proj = project(gaussians, camera)
     bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
-    acc, _, ent = forward_traversal(proj, keep[:, None], bins, entropy=True)
-    s, e = acc[0], ent[0]  # sum w, sum w log w
+
+    def entropy_fn(ctx: ForwardContext, ent):  # sum of w log w over the kept splats
+        w = ctx.weight
+        return ent + jnp.where(ctx.composited, w * jnp.log(jnp.where(ctx.composited, w, 1.0)), 0.0) * ctx.slot.features[0][:, None]
+
+    zeros = jnp.zeros((bins.tiles_x * bins.tiles_y, bins.tile**2), gaussians.dtype)
+    acc, _, e = forward_traversal(proj, keep[:, None], bins, slot_fn=entropy_fn, carry_init=zeros, record=False)
+    s = acc[0]  # sum w
     ok = s > 0
     s_safe = jnp.where(ok, s, 1.0)
     h = jnp.where(ok, jnp.log(s_safe) - e / s_safe, 0.0)  # -sum (w/s) log(w/s)

@@ -16,7 +16,9 @@ The renderer has three stages, each a pure function:
    transmittance rule) or the lists are exhausted; tiles are sorted by list length into blocks
    that stop on their own. Its custom VJP rebuilds the transmittance backwards from its final
    value, as the reference CUDA rasterizers do; the same reverse traversal
-   (:func:`reverse_traversal`) gives Fisher diagonals and any other per-slot reduction.
+   (:func:`reverse_traversal`) gives Fisher diagonals and any other per-slot reduction, and the
+   forward one (:func:`forward_traversal`) folds any per-pixel reduction (ray entropy, EIG scores)
+   through a slot function.
 
 :func:`render` chains them into ``RenderOutput(rgb, depth, silhouette, overflow)``.
 """
@@ -45,6 +47,7 @@ __all__ = [
     "ProjectedGaussians",
     "RenderOutput",
     "TileBins",
+    "ForwardContext",
     "Traversal",
     "SlotContext",
     "bin_tiles",
@@ -458,71 +461,99 @@ def _slot(j, row, length, px, py, gid=None):
     return _Slot(gid, in_list, dx, dy, r, o, gauss, alpha, row[:, 4:].T)
 
 
+class ForwardContext(eqx.Module):
+    """What the forward traversal knows at one slot, for every pixel of every tile.
+
+    ``composited`` marks pixels where the slot's splat is composited (alive, ``alpha >= 1/255`` and
+    not ending the pixel), ``trans`` is the transmittance before it, ``weight = alpha T`` its
+    compositing weight (0 where not composited) and ``acc`` the composited features of the slots in
+    front of it, ``sum_{k < i} w_k f_k``. ``slot.features`` also holds the ``extra`` columns.
+    """
+
+    slot: _Slot
+    composited: Bool[Array, "t q"]
+    trans: Float[Array, "t q"]
+    weight: Float[Array, "t q"]
+    acc: tuple[Float[Array, "t q"], ...]
+
+
 def forward_traversal(
     proj: ProjectedGaussians,
     features: Float[Array, "n f"],
     bins: TileBins,
     *,
-    entropy: bool = False,
+    extra: Float[Array, "n e"] | None = None,
+    slot_fn: Callable | None = None,
+    carry_init=(),
+    record: bool = True,
     chunk: int = CHUNK,
-) -> tuple[Float[Array, "f t q"], Traversal, Float[Array, "f t q"] | None]:
+):
     """Front-to-back compositing of ``features`` over every tile's list: ``sum_i w_i f_i``.
 
-    ``w_i = alpha_i T_i``. With ``entropy=True`` it also accumulates ``sum_i w_i log(w_i) f_i``
-    (ray entropy of the normalized weights, SPEC 8). Returns feature-major, tile-major pixel sums
-    and the :class:`Traversal` state that :func:`reverse_traversal` needs.
+    ``w_i = alpha_i T_i``. ``slot_fn(ctx, carry) -> carry``, if given, folds every slot's
+    :class:`ForwardContext` into a pytree of per-pixel ``(t, tile^2)`` arrays (``carry_init``, in
+    tile order): a per-pixel reduction in the same pass (ray entropy, EIG scores). ``extra``
+    per-splat columns ride along in ``ctx.slot.features`` without being composited. Returns the
+    feature-major, tile-major pixel sums ``(f, t, q)``, the :class:`Traversal` state that
+    :func:`reverse_traversal` needs (``None`` with ``record=False``, which saves two per-pixel
+    carries: an ended pixel's transmittance is set to 0 instead) and the final carry (tile order).
     """
     dtype = features.dtype
     n_feat = features.shape[1]
     length = bins.count
     blocks = _blocks(bins, length, dtype)
-    table = _pair_table(proj, features, bins)
+    table = _pair_table(proj, features if extra is None else jnp.concatenate([features, extra], 1), bins)
 
     def run_block(block):
-        start, length, px, py = block
+        start, length, px, py, carry = block
+        shape = px.shape
         max_len = jnp.max(length)
 
         def step(j, row, state):
-            trans, acc, ent, alive, end = state
+            trans, acc, alive, end, carry = state
             s = _slot(j, row, length, px, py)
-            hit = alive & (s.alpha >= ALPHA_MIN)
+            hit = s.alpha >= ALPHA_MIN
+            if record:
+                hit = hit & alive
             t_next = trans * (1.0 - s.alpha)
-            stop = hit & (t_next < TRANSMITTANCE_MIN)
+            stop = hit & (t_next < TRANSMITTANCE_MIN)  # an ended pixel (T = 0 unrecorded) stops again
             comp = hit & ~stop
             w = jnp.where(comp, s.alpha * trans, 0.0)
+            if slot_fn is not None:
+                carry = slot_fn(ForwardContext(s, comp, trans, w, acc), carry)
             acc = tuple(a + w * s.features[f][:, None] for f, a in enumerate(acc))
-            if entropy:
-                wlogw = jnp.where(comp, w * jnp.log(jnp.where(comp, w, 1.0)), 0.0)
-                ent = tuple(e + wlogw * s.features[f][:, None] for f, e in enumerate(ent))
-            end = jnp.where(stop, j, end)
-            return jnp.where(comp, t_next, trans), acc, ent, alive & ~stop, end
+            if record:
+                return jnp.where(comp, t_next, trans), acc, alive & ~stop, jnp.where(stop, j, end), carry
+            return jnp.where(comp, t_next, jnp.where(stop, 0.0, trans)), acc, alive, end, carry
 
-        def body(carry):
-            j0, state = carry
+        def body(loop):
+            j0, state = loop
             rows, _ = _chunk_rows(table, start, j0, chunk)
             for c in range(chunk):
                 state = step(j0 + c, rows[:, c], state)
             return j0 + chunk, state
 
-        def more(carry):
-            j0, (_, _, _, alive, _) = carry
+        def more(loop):
+            j0, (trans, _, alive, _, _) = loop
+            alive = alive if record else trans > 0.0
             return (j0 < max_len) & jnp.any(alive & (j0 < length)[:, None])
 
-        trans = jnp.ones(px.shape, dtype)
-        acc = tuple(jnp.zeros(px.shape, dtype) for _ in range(n_feat))
-        ent = acc if entropy else ()
-        alive = jnp.ones(px.shape, bool)
-        end = jnp.broadcast_to(length[:, None], px.shape).astype(jnp.int32)
-        init = (jnp.int32(0), (trans, acc, ent, alive, end))
-        _, (trans, acc, ent, _, end) = jax.lax.while_loop(more, body, init)
-        return trans, jnp.stack(acc), (jnp.stack(ent) if entropy else jnp.zeros((), dtype)), end
+        trans = jnp.ones(shape, dtype)
+        acc = tuple(jnp.zeros(shape, dtype) for _ in range(n_feat))
+        alive = jnp.ones(shape, bool) if record else ()
+        end = jnp.broadcast_to(length[:, None], shape).astype(jnp.int32) if record else ()
+        init = (jnp.int32(0), (trans, acc, alive, end, carry))
+        _, (trans, acc, _, end, carry) = jax.lax.while_loop(more, body, init)
+        return trans, jnp.stack(acc), end, carry
 
-    trans, acc, ent, end = jax.lax.map(run_block, (blocks.start, blocks.length, blocks.px, blocks.py))
-    trans, end = blocks.merge(trans), blocks.merge(end)
+    xs = (blocks.start, blocks.length, blocks.px, blocks.py, jax.tree.map(blocks.split, carry_init))
+    trans, acc, end, carry = jax.lax.map(run_block, xs)
     acc = jnp.moveaxis(blocks.merge(jnp.moveaxis(acc, 2, 1)), 1, 0)
-    ent = jnp.moveaxis(blocks.merge(jnp.moveaxis(ent, 2, 1)), 1, 0) if entropy else None
-    end = jnp.minimum(end, length[:, None])
-    return acc, Traversal(trans, end, length), ent
+    carry = jax.tree.map(blocks.merge, carry)
+    if not record:
+        return acc, None, carry
+    trans, end = blocks.merge(trans), blocks.merge(end)
+    return acc, Traversal(trans, jnp.minimum(end, length[:, None]), length), carry
 
 
 class SlotContext(eqx.Module):
@@ -622,7 +653,7 @@ def reverse_traversal(
 def _composite(uv, radius, opacity, features, static_arrays):
     depth, valid, bins = static_arrays
     proj = ProjectedGaussians(uv, radius, opacity, depth, valid)
-    acc, _, _ = forward_traversal(proj, features, bins)
+    acc, _, _ = forward_traversal(proj, features, bins, record=False)
     return acc
 
 

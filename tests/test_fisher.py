@@ -13,7 +13,7 @@ import pytest
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.gaussians import Gaussians
-from raem_jax.render import render
+from raem_jax.render import project, render
 
 
 # ---------------------------------------------------------------------------------- dense reference
@@ -139,6 +139,46 @@ def test_view_fisher_diagonal_matches_dense_jacobian(width, height, depth_weight
     for k in ref:
         assert np.all(np.asarray(getattr(h, k))[inactive] == 0.0)
     assert h.active is g.active
+
+
+def test_image_jacobian_matches_autodiff_of_the_projection():
+    """The analytic d theta / d w (theta = u, v, r, o, rgb, z) equals forward-mode autodiff of ``project``."""
+    g = _scene(seed=3)
+    rot = np.array([[np.cos(0.3), 0.0, np.sin(0.3)], [0.0, 1.0, 0.0], [-np.sin(0.3), 0.0, np.cos(0.3)]])
+    w2c = np.eye(4)
+    w2c[:3, :3], w2c[:3, 3] = rot, [0.1, -0.2, 0.4]
+    cam = _camera(40, 32, w2c=w2c)
+    proj = project(g, cam)
+
+    def theta(packed):
+        gg = fisher.unpack_parameters(packed, g)
+        p = project(gg, cam)
+        return jnp.concatenate([p.uv, p.radius[:, None], p.opacity[:, None], gg.rgb, p.depth[:, None]], -1)
+
+    full = jax.jacfwd(theta)(fisher.pack_parameters(g))  # (n, 8, n, 8); Gaussians do not interact
+    idx = np.arange(g.capacity)
+    want = np.asarray(full[idx, :, idx, :]) * np.asarray(proj.valid)[:, None, None]
+    got = np.zeros_like(want)
+    for t, row in enumerate(fisher._image_jacobian(cam, proj)):
+        for j, x in row.items():
+            got[:, t, j] = x
+    assert np.asarray(proj.valid).sum() == 30
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("depth_weight", [0.0, 1.0])
+def test_float32_scores_agree_with_float64(depth_weight):
+    """Scores in float32 stay within 1e-5 of float64 on an overlapping scene (measured 5e-7)."""
+    g = _scene(n=200, seed=11, spread=1.2, capacity=256)
+    h_train = fisher.accumulate(g, [_shifted(0.2)], chunk=1)
+    w2c = np.eye(4)
+    w2c[:3, 3] = [0.3, 0.1, 0.2]
+    cams = [_camera(48, 40), _camera(48, 40, w2c=w2c)]
+    want = np.asarray(fisher.eig_scores(g, cams, h_train, depth_weight=depth_weight, chunk=2))
+    g32, h32 = g.astype(jnp.float32), h_train.astype(jnp.float32)
+    got = np.asarray(fisher.eig_scores(g32, cams, h32, depth_weight=depth_weight, chunk=2))
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=1e-5)
 
 
 def test_culled_and_unseen_gaussians_get_zero():
