@@ -138,12 +138,14 @@ def project(gaussians: Gaussians, camera: Camera) -> ProjectedGaussians:
     trans = camera.translation.astype(dtype)
     fx, fy = camera.fx.astype(dtype), camera.fy.astype(dtype)
     cx, cy = camera.cx.astype(dtype), camera.cy.astype(dtype)
-    pc = gaussians.means @ rot.T + trans
-    z = pc[:, 2]
+    m = gaussians.means
+    # R p + t as three fused multiply-adds per row (a (n, 3) x (3, 3) matmul runs as a library call,
+    # measured 10 ms for 4e5 Gaussians on the CPU backend against well under 1 ms fused)
+    x, y, z = (m[:, 0] * rot[i, 0] + m[:, 1] * rot[i, 1] + m[:, 2] * rot[i, 2] + trans[i] for i in range(3))
     valid = (gaussians.mask > 0.5) & (z > camera.near) & (z < camera.far)
     zs = jnp.where(valid, z, 1.0)
-    u = fx * pc[:, 0] / zs + cx
-    v = fy * pc[:, 1] / zs + cy
+    u = fx * x / zs + cx
+    v = fy * y / zs + cy
     radius = 0.5 * (fx + fy) * jnp.exp(gaussians.log_scales) / zs
     opacity = jax.nn.sigmoid(gaussians.logit_opacities)
     return ProjectedGaussians(jnp.stack([u, v], -1), radius, opacity, z, valid)
