@@ -33,7 +33,7 @@ Gaussians: ``sum_j inv_j H_j = sum M_(theta theta') Q_(theta theta')`` with ``Q 
 (``inv = 1 / (H_train + lambda)``, :func:`_score_coefficients`), so every slot's contribution is a
 density over its pixels. A first forward pass composites every pixel's final color ``C``; a
 second folds the densities into one per-pixel sum, each slot's ``d out / d alpha`` formed as
-``(sum_{j<i} w_j f_j + f_i T_i - C) / (1 - alpha)`` (:func:`_score_slot_fn`): two forward passes
+``(f_i T_i - R) / (1 - alpha)`` with ``R = C - sum_{j<i} w_j f_j`` (:func:`_score_slot_fn`): two forward passes
 and no reverse one. :func:`eig_per_gaussian` keeps the per-Gaussian shares (reverse traversal,
 one contracted number per slot).
 
@@ -300,30 +300,32 @@ def _score_slot_fn(n_feat: int, depth_weight):
     """The second forward pass of a score: every slot's score density, folded per pixel.
 
     With the pixel's final values ``C_k`` known (from a first pass), a slot's derivative of output
-    k is ``d out_k / d alpha = e_k / (1 - alpha)`` with ``e_k = sum_{j<i} w_j f_jk + f_ik T_i - C_k``
-    (minus the features composited behind it), so its score density is
+    k is ``d out_k / d alpha = e_k / (1 - alpha)`` with ``e_k = f_ik T_i - R_k`` and
+    ``R_k = C_k - sum_{j<i} w_j f_jk`` what is still to be composited at the slot (its own and the
+    features behind it), so its score density is
     ``(G / (1 - alpha))^2 P(dx, dy) sum_k e_k^2 + c_7 w^2`` (plus, with depth, the cross term
     ``w G / (1 - alpha) L(dx, dy) e_D``), with ``P`` and ``L`` the contracted moment weights of
-    :func:`_score_weights`. Carry: ``(density sum, C_k...)``, the ``C_k`` unchanged.
+    :func:`_score_weights`. Carry: ``(density sum, R_k...)``, ``R_k`` starting at ``C_k``; the
+    slot's features are the first ``n_feat`` of its ``extra`` columns (nothing is composited).
     """
     channel = (1.0, 1.0, 1.0, depth_weight)
 
     def slot_fn(ctx: ForwardContext, carry):
-        total, final = carry
+        total, rest = carry
         s, trans, w = ctx.slot, ctx.trans, ctx.weight
-        vals = s.features
-        coef = [c[:, None] for c in vals[n_feat:]]
+        vals = [v[:, None] for v in s.features]
+        coef = vals[n_feat:]
         unclamped = ctx.composited & (s.opacity[:, None] * s.gauss < ALPHA_MAX)
         q = jnp.where(unclamped, s.gauss / (1.0 - s.alpha), 0.0)  # d alpha / d o over (1 - alpha)
         dx, dy = s.dx, s.dy
         d2 = dx * dx + dy * dy
         poly = coef[6] + dx * (coef[0] * dx + coef[1] * dy + coef[2] * d2) + dy * (coef[3] * dy + coef[4] * d2) + coef[5] * (d2 * d2)
-        e = [ctx.acc[k] + vals[k][:, None] * trans - final[k] for k in range(n_feat)]
+        e = [vals[k] * trans - rest[k] for k in range(n_feat)]
         e2 = sum(channel[k] * (e[k] * e[k]) for k in range(n_feat))
         density = (q * q) * poly * e2 + coef[7] * (w * w)
         if n_feat == 4:
             density = density + (w * q) * (coef[8] * dx + coef[9] * dy + coef[10] * d2) * e[3]
-        return total + density, final
+        return total + density, tuple(rest[k] - w * vals[k] for k in range(n_feat))
 
     return slot_fn
 
@@ -343,8 +345,10 @@ def _view_score(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_ca
     dw = jnp.asarray(depth_weight, dtype)
     extra = _score_weights(gaussians, camera, proj, inv.astype(dtype), dw, with_depth)
     carry = (jnp.zeros_like(final[0]), tuple(final))
+    none = jnp.zeros((feats.shape[0], 0), dtype)  # the slot function composites the rest itself
     _, _, (total, _) = forward_traversal(
-        proj, feats, bins, extra=extra, slot_fn=_score_slot_fn(feats.shape[1], dw), carry_init=carry, record=False, chunk=SCORE_CHUNK
+        proj, none, bins, extra=jnp.concatenate([feats, extra], 1), slot_fn=_score_slot_fn(feats.shape[1], dw),
+        carry_init=carry, record=False, chunk=SCORE_CHUNK,
     )
     return jnp.sum(tiles_to_image(total, bins, camera.width, camera.height))  # drops partial tiles' padding
 

@@ -546,11 +546,11 @@ def forward_traversal(
         end = jnp.broadcast_to(length[:, None], shape).astype(jnp.int32) if record else ()
         init = (jnp.int32(0), (trans, acc, alive, end, carry))
         _, (trans, acc, _, end, carry) = jax.lax.while_loop(more, body, init)
-        return trans, jnp.stack(acc), end, carry
+        return trans, (jnp.stack(acc) if acc else jnp.zeros((0,) + shape, dtype)), end, carry
 
     xs = (blocks.start, blocks.length, blocks.px, blocks.py, jax.tree.map(blocks.split, carry_init))
     trans, acc, end, carry = jax.lax.map(run_block, xs)
-    acc = jnp.moveaxis(blocks.merge(jnp.moveaxis(acc, 2, 1)), 1, 0)
+    acc = jnp.moveaxis(blocks.merge(jnp.moveaxis(acc, 2, 1)), 1, 0) if n_feat else jnp.zeros((0,) + bins.count.shape + acc.shape[-1:], dtype)
     carry = jax.tree.map(blocks.merge, carry)
     if not record:
         return acc, None, carry
