@@ -497,8 +497,8 @@ def forward_traversal(
     tile order): a per-pixel reduction in the same pass (ray entropy, EIG scores). ``extra``
     per-splat columns ride along in ``ctx.slot.features`` without being composited. Returns the
     feature-major, tile-major pixel sums ``(f, t, q)``, the :class:`Traversal` state that
-    :func:`reverse_traversal` needs (``None`` with ``record=False``, which saves two per-pixel
-    carries: an ended pixel's transmittance is set to 0 instead) and the final carry (tile order).
+    :func:`reverse_traversal` needs (``None`` with ``record=False``, which saves the per-pixel end
+    slot: an ended pixel's transmittance is set to 0 instead) and the final carry (tile order).
     """
     dtype = features.dtype
     n_feat = features.shape[1]
@@ -512,11 +512,11 @@ def forward_traversal(
         max_len = jnp.max(length)
 
         def step(j, row, state):
-            trans, acc, alive, end, carry = state
+            trans, acc, end, carry = state
             s = _slot(j, row, length, px, py)
             hit = s.alpha >= ALPHA_MIN
             if record:
-                hit = hit & alive
+                hit = hit & (end >= j)  # not ended before this slot (end starts at the list length)
             t_next = trans * (1.0 - s.alpha)
             stop = hit & (t_next < TRANSMITTANCE_MIN)  # an ended pixel (T = 0 unrecorded) stops again
             comp = hit & ~stop
@@ -525,8 +525,8 @@ def forward_traversal(
                 carry = slot_fn(ForwardContext(s, comp, trans, w, acc), carry)
             acc = tuple(a + w * s.features[f][:, None] for f, a in enumerate(acc))
             if record:
-                return jnp.where(comp, t_next, trans), acc, alive & ~stop, jnp.where(stop, j, end), carry
-            return jnp.where(comp, t_next, jnp.where(stop, 0.0, trans)), acc, alive, end, carry
+                return jnp.where(comp, t_next, trans), acc, jnp.where(stop, j, end), carry
+            return jnp.where(comp, t_next, jnp.where(stop, 0.0, trans)), acc, end, carry
 
         def body(loop):
             j0, state = loop
@@ -536,16 +536,15 @@ def forward_traversal(
             return j0 + chunk, state
 
         def more(loop):
-            j0, (trans, _, alive, _, _) = loop
-            alive = alive if record else trans > 0.0
+            j0, (trans, _, end, _) = loop
+            alive = end >= j0 if record else trans > 0.0
             return (j0 < max_len) & jnp.any(alive & (j0 < length)[:, None])
 
         trans = jnp.ones(shape, dtype)
         acc = tuple(jnp.zeros(shape, dtype) for _ in range(n_feat))
-        alive = jnp.ones(shape, bool) if record else ()
         end = jnp.broadcast_to(length[:, None], shape).astype(jnp.int32) if record else ()
-        init = (jnp.int32(0), (trans, acc, alive, end, carry))
-        _, (trans, acc, _, end, carry) = jax.lax.while_loop(more, body, init)
+        init = (jnp.int32(0), (trans, acc, end, carry))
+        _, (trans, acc, end, carry) = jax.lax.while_loop(more, body, init)
         return trans, (jnp.stack(acc) if acc else jnp.zeros((0,) + shape, dtype)), end, carry
 
     xs = (blocks.start, blocks.length, blocks.px, blocks.py, jax.tree.map(blocks.split, carry_init))
