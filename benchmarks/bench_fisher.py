@@ -1,7 +1,7 @@
 """Fisher diagonal and EIG scoring benchmark (issue 5): N = 5e4 synthetic volume, 256 x 256, float32.
 
     .venv/bin/python benchmarks/bench_fisher.py [--n 50000] [--candidates 250] [--chunks 1,2,4,8]
-        [--scales 0.5,0.25] [--repeats 3]
+        [--scales 0.5,0.25] [--repeats 3] [--score-repeats 2]
 
 Reports one view's diagonal as a ratio to one forward render in the same run, the time to score
 the candidates after compilation for each chunk size, peak RSS, and the Spearman rank correlation
@@ -57,6 +57,7 @@ def main():
     ap.add_argument("--chunks", default="1,4")
     ap.add_argument("--scales", default="0.5,0.25")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--score-repeats", type=int, default=2, help="timed runs of each 250-candidate scoring (best kept)")
     args = ap.parse_args()
 
     g = synthetic_volume(args.n)
@@ -77,7 +78,7 @@ def main():
     full = None
     for chunk in [int(c) for c in args.chunks.split(",")]:
         score = lambda: fisher.eig_scores(g, cands, h_train, chunk=chunk, pair_capacity=cap_all)  # noqa: E731
-        first, best = best_time(score, 1)
+        first, best = best_time(score, args.score_repeats)
         full = np.asarray(score())
         print(f"score {args.candidates} candidates, chunk {chunk}: {best:7.2f} s   (first call incl. compile {first:.1f} s)")
     for scale in [float(s) for s in args.scales.split(",") if s]:
@@ -85,7 +86,7 @@ def main():
         cap_s = pair_capacity(g, small)
         chunk = int(args.chunks.split(",")[-1])
         score = lambda: fisher.eig_scores(g, small, h_train, chunk=chunk, pair_capacity=cap_s)  # noqa: E731
-        first, best = best_time(score, 1)
+        first, best = best_time(score, args.score_repeats)
         rho = spearmanr(full, np.asarray(score())).statistic
         top = int(np.argmax(full)) == int(np.argmax(np.asarray(score())))
         print(
