@@ -191,6 +191,14 @@ def _moment_slot_fn(n_feat: int, depth_weight, contract: bool = False):
     return slot_fn
 
 
+def _binned_view(gaussians: Gaussians, camera: Camera, pair_cap: int, with_depth: bool):
+    """A view's splats, its 8 x 8 tile lists and the composited outputs' features (rgb[, z])."""
+    proj = project(gaussians, camera)
+    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
+    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
+    return proj, bins, feats
+
+
 def _slot_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, inv=None):
     """One view's projection and per-Gaussian moment sums (N, moments), or with ``inv`` its score shares (N, 1).
 
@@ -199,9 +207,7 @@ def _slot_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: 
     ``inv`` (``1 / (H_train + lambda)`` per packed parameter) is given. Traceable, ``camera`` unbatched.
     """
     dtype = gaussians.dtype
-    proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
-    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
+    proj, bins, feats = _binned_view(gaussians, camera, pair_cap, with_depth)
     n_feat = feats.shape[1]
     _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
@@ -338,9 +344,7 @@ def _view_score(gaussians: Gaussians, camera: Camera, inv, depth_weight, pair_ca
     per slot and no reverse pass runs.
     """
     dtype = gaussians.dtype
-    proj = project(gaussians, camera)
-    bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
-    feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
+    proj, bins, feats = _binned_view(gaussians, camera, pair_cap, with_depth)
     final, _, _ = forward_traversal(proj, feats, bins, record=False)
     dw = jnp.asarray(depth_weight, dtype)
     extra = _score_weights(gaussians, camera, proj, inv.astype(dtype), dw, with_depth)
