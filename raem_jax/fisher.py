@@ -40,7 +40,8 @@ one contracted number per slot).
 **Batches of views.** :func:`accumulate` and :func:`eig_scores` take a list or a stacked Camera,
 split it into chunks of ``chunk`` views (the last chunk padded by repeating its last view, whose
 results are dropped) and run one jit-compiled function per chunk (``lax.map`` over its views): one compilation per
-chunk size and pair capacity, whatever the number of views. The pair capacity (static size of the
+chunk size and pair capacity, whatever the number of views. :data:`CONCURRENT_CHUNKS` chunks are
+in flight at once, from host threads (:func:`map_chunks`). The pair capacity (static size of the
 tile lists) is computed once for all the views. ``scale < 1`` scores every candidate at a lower
 resolution (:meth:`Camera.scaled`); the diagonal is a pixel sum, so only the ranking matters there
 (``docs/fisher.md`` reports the rank correlation it keeps).
@@ -48,6 +49,7 @@ resolution (:meth:`Camera.scaled`); the diagonal is a pixel sum, so only the ran
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -88,6 +90,11 @@ __all__ = [
 N_PARAMS = 8
 #: Default number of views per compiled chunk.
 DEFAULT_CHUNK = 4
+#: Chunks of views computed at once, each dispatched from its own host thread. One traversal keeps
+#: the CPU backend's cores only partly busy (its slots depend on each other), and two chunks in
+#: flight fill the gaps: 250 candidates score about 1.3x faster on the 2-core machine
+#: (docs/benchmarks.md). Results do not depend on it.
+CONCURRENT_CHUNKS = 2
 
 
 # ---------------------------------------------------------------------------------- packing
@@ -432,14 +439,20 @@ def _resolve_pair_capacity(fn: str, gaussians, cameras, pair_capacity) -> int:
     return _pair_capacity(gaussians, cameras)
 
 
-def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args) -> list:
-    """``fn(cameras_chunk, weights, *args)`` for fixed-size chunks of a stacked Camera.
+def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args, workers: int | None = None) -> list:
+    """``fn(cameras_chunk, weights, *args)`` for fixed-size chunks of a stacked Camera, in order.
 
     The last chunk is padded by repeating the last view; ``weights`` (chunk,) is 1 for real views and
-    0 for padding. Every call has the same shapes, so ``fn`` compiles once per chunk size.
+    0 for padding. Every call has the same shapes, so ``fn`` compiles once per chunk size. The first
+    chunk runs (and compiles) on the calling thread; the others run ``workers`` at a time
+    (:data:`CONCURRENT_CHUNKS` by default) from host threads, each waiting for its own result.
+    Results do not depend on ``workers``; traced arguments run one chunk after the other.
     """
     if not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    workers = CONCURRENT_CHUNKS if workers is None else workers
+    if not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     n = cameras.batch_shape[0]
     chunk = int(chunk)
     n_chunks = -(-n // chunk)
@@ -447,11 +460,17 @@ def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args) -> list:
     if pad:
         cameras = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), cameras)
     weights = jnp.concatenate([jnp.ones(n), jnp.zeros(pad)])
-    outs = []
-    for k in range(n_chunks):
+
+    def call(k):
         sl = slice(k * chunk, (k + 1) * chunk)
-        outs.append(fn(jax.tree.map(lambda x: x[sl], cameras), weights[sl], *args))
-    return outs
+        return fn(jax.tree.map(lambda x: x[sl], cameras), weights[sl], *args)
+
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((cameras, args)))
+    if traced or workers == 1 or n_chunks <= 2:  # (tracing is per thread)
+        return [call(k) for k in range(n_chunks)]
+    first = jax.block_until_ready(call(0))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=int(workers)) as pool:
+        return [first] + list(pool.map(lambda k: jax.block_until_ready(call(k)), range(1, n_chunks)))
 
 
 def _one_view_args(fn: str, gaussians, camera, depth_weight, pair_capacity):

@@ -210,6 +210,20 @@ def test_accumulate_and_batched_scores_equal_one_at_a_time():
     np.testing.assert_allclose(batched, one_by_one, rtol=1e-10)
     np.testing.assert_allclose(listed, batched, rtol=1e-12)
     assert len(set(np.round(np.asarray(batched), 6))) == 3  # distinct views, distinct scores
+    # chunks of one view: the second and third run concurrently from host threads
+    np.testing.assert_allclose(fisher.eig_scores(g, cands, h_train, lam=lam, chunk=1), batched, rtol=1e-12)
+
+
+def test_map_chunks_keeps_order_whatever_the_workers():
+    cams = stack_cameras([_shifted(0.1 * k) for k in range(7)])
+    fn = lambda c, w: (c.w2c[:, 0, 3], w)  # noqa: E731
+    outs = {k: fisher.map_chunks(fn, cams, 2, workers=k) for k in (1, 3)}
+    for k, parts in outs.items():
+        xs = np.concatenate([p[0] for p in parts])
+        np.testing.assert_allclose(xs[:7], cams.w2c[:, 0, 3])
+        np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), [1] * 7 + [0])
+    with pytest.raises(ValueError, match="workers"):
+        fisher.map_chunks(fn, cams, 2, workers=0)
 
 
 @pytest.mark.parametrize(("width", "height", "depth_weight"), [(32, 32, 0.0), (36, 20, 2.0), (40, 24, 0.5)])
