@@ -1,11 +1,13 @@
-"""Fisher diagonal and EIG scoring benchmark (issue 5): N = 5e4 synthetic volume, 256 x 256, float32.
+"""Fisher diagonal and EIG scoring benchmark (issue 5): N = 5e4 synthetic volume and the 4e5 surface map, 256 x 256, float32.
 
     .venv/bin/python benchmarks/bench_fisher.py [--n 50000] [--candidates 250] [--chunks 1,2,4,8]
-        [--scales 0.5,0.25] [--repeats 3] [--score-repeats 2]
+        [--scales 0.5,0.25] [--repeats 3] [--score-repeats 2] [--surface-n 400000] [--surface-candidates 250]
 
 Reports one view's diagonal as a ratio to one forward render in the same run, the time to score
 the candidates after compilation for each chunk size, peak RSS, and the Spearman rank correlation
-of lower-resolution scores with full-resolution ones.
+of lower-resolution scores with full-resolution ones; then, for the realistic surface map of the
+renderer benchmark (``--surface-n 0`` skips it), the diagonal's ratio and the time to score
+candidate poses sampled inside the room (SPEC 9's sampler).
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import spearmanr
 
-from common import synthetic_volume  # the renderer benchmark's volume (benchmarks/ is on sys.path)
+from common import surface_map, synthetic_volume  # the renderer benchmark's scenes (benchmarks/ is on sys.path)
 
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
+from raem_jax.groundtruth import sample_candidate_cameras
 from raem_jax.render import pair_capacity, render
+from raem_jax.scenes import procedural
 
 
 def candidates(k: int, seed: int = 1) -> list[Camera]:
@@ -58,6 +62,8 @@ def main():
     ap.add_argument("--scales", default="0.5,0.25")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--score-repeats", type=int, default=2, help="timed runs of each 250-candidate scoring (best kept)")
+    ap.add_argument("--surface-n", type=int, default=400_000, help="Gaussians of the surface map (0: skip it)")
+    ap.add_argument("--surface-candidates", type=int, default=250)
     args = ap.parse_args()
 
     g = synthetic_volume(args.n)
@@ -66,10 +72,7 @@ def main():
     cap = pair_capacity(g, cam)
     print(f"N = {args.n}, 256 x 256, float32, {jax.devices()[0].platform}, pair capacity {cap}")
 
-    r_first, r_best = best_time(lambda: render(g, cam, pair_capacity=cap).rgb, args.repeats)
-    f_first, f_best = best_time(lambda: fisher.view_fisher_diagonal(g, cam, pair_capacity=cap).means, args.repeats)
-    print(f"forward render      : {r_best * 1e3:8.1f} ms   (first call {r_first:.1f} s)")
-    print(f"view Fisher diagonal: {f_best * 1e3:8.1f} ms   (first call {f_first:.1f} s)   ratio {f_best / r_best:.2f}x")
+    diagonal_ratio(g, cam, args.repeats)
 
     cands = stack_cameras(candidates(args.candidates))
     h_train = fisher.accumulate(g, [cam], chunk=1)
@@ -93,6 +96,37 @@ def main():
             f"scale {scale:4.2f} ({small.width} x {small.height}): {best:7.2f} s   Spearman rho {rho:.4f}   "
             f"same best view: {top}"
         )
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+    if args.surface_n:
+        surface(args)
+
+
+def diagonal_ratio(g, cam, repeats: int) -> None:
+    """One view's diagonal against one forward render of the same view, both compiled."""
+    cap = pair_capacity(g, cam)
+    r_first, r_best = best_time(lambda: render(g, cam, pair_capacity=cap).rgb, repeats)
+    f_first, f_best = best_time(lambda: fisher.view_fisher_diagonal(g, cam, pair_capacity=cap).means, repeats)
+    print(f"forward render      : {r_best * 1e3:8.1f} ms   (first call {r_first:.1f} s)")
+    print(f"view Fisher diagonal: {f_best * 1e3:8.1f} ms   (first call {f_first:.1f} s)   ratio {f_best / r_best:.2f}x")
+
+
+def surface(args) -> None:
+    """The realistic surface map: the diagonal's ratio and scoring candidate poses inside the room."""
+    g, cam = surface_map(args.surface_n)
+    cam = fisher.canonical_camera(cam, jnp.float32)
+    print(f"surface map, N = {g.capacity}, 256 x 256, float32")
+    diagonal_ratio(g, cam, args.repeats)
+    cands = sample_candidate_cameras(procedural("default"), args.surface_candidates, seed=1)
+    cands = fisher.canonical_camera(cands, jnp.float32)
+    h_train = fisher.accumulate(g, [cam], chunk=1)
+    cap_all = pair_capacity(g, cands)
+    chunk = int(args.chunks.split(",")[-1])
+    score = lambda: fisher.eig_scores(g, cands, h_train, chunk=chunk, pair_capacity=cap_all)  # noqa: E731
+    first, best = best_time(score, args.score_repeats)
+    print(
+        f"score {args.surface_candidates} candidates in the room, chunk {chunk}: {best:7.2f} s   "
+        f"(first call incl. compile {first:.1f} s; pair capacity {cap_all})"
+    )
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 
