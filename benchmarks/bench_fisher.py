@@ -13,6 +13,7 @@ candidate poses sampled inside the room (SPEC 9's sampler).
 from __future__ import annotations
 
 import argparse
+import math
 import resource
 import time
 
@@ -42,11 +43,11 @@ def candidates(k: int, seed: int = 1) -> list[Camera]:
 
 
 def best_time(fn, repeats: int) -> tuple[float, float]:
-    """(first call incl. compilation, best of ``repeats`` later calls), seconds."""
+    """(first call incl. compilation, best of ``repeats`` later calls; inf if none), seconds."""
     t = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t
-    times = []
+    times = [math.inf]
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn())
@@ -102,10 +103,13 @@ def main():
 
 
 def diagonal_ratio(g, cam, repeats: int) -> None:
-    """One view's diagonal against one forward render of the same view, both compiled."""
+    """One view's diagonal against one forward render of the same view, timed alternately (best of each)."""
     cap = pair_capacity(g, cam)
-    r_first, r_best = best_time(lambda: render(g, cam, pair_capacity=cap).rgb, repeats)
-    f_first, f_best = best_time(lambda: fisher.view_fisher_diagonal(g, cam, pair_capacity=cap).means, repeats)
+    fwd = lambda: render(g, cam, pair_capacity=cap).rgb  # noqa: E731
+    diag = lambda: fisher.view_fisher_diagonal(g, cam, pair_capacity=cap).means  # noqa: E731
+    (r_first, r_best), (f_first, f_best) = best_time(fwd, 0), best_time(diag, 0)
+    for _ in range(repeats):  # alternating, so that the machine's speed drifts alike for both
+        r_best, f_best = min(r_best, best_time(fwd, 1)[1]), min(f_best, best_time(diag, 1)[1])
     print(f"forward render      : {r_best * 1e3:8.1f} ms   (first call {r_first:.1f} s)")
     print(f"view Fisher diagonal: {f_best * 1e3:8.1f} ms   (first call {f_first:.1f} s)   ratio {f_best / r_best:.2f}x")
 

@@ -13,7 +13,7 @@ import pytest
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.gaussians import Gaussians
-from raem_jax.render import project, render
+from raem_jax.render import pair_capacity, project, render
 
 
 # ---------------------------------------------------------------------------------- dense reference
@@ -212,6 +212,18 @@ def test_accumulate_and_batched_scores_equal_one_at_a_time():
     assert len(set(np.round(np.asarray(batched), 6))) == 3  # distinct views, distinct scores
     # chunks of one view: the second and third run concurrently from host threads
     np.testing.assert_allclose(fisher.eig_scores(g, cands, h_train, lam=lam, chunk=1), batched, rtol=1e-12)
+
+
+@pytest.mark.parametrize(("width", "height"), [(48, 24), (33, 20)])
+def test_strips_sum_to_the_whole_view(width, height):
+    # an even-width view is computed as two concurrent strips; an odd one in one piece
+    g = _scene(seed=3)
+    cam = _camera(width=width, height=height)
+    assert (fisher._strips(fisher.canonical_camera(cam, g.dtype), 2) is None) == bool(width % 2)
+    h = fisher.view_fisher_diagonal(g, cam, depth_weight=0.5)
+    cap = pair_capacity(g, cam)
+    whole = fisher._view_hessian_jit(g, fisher.canonical_camera(cam, g.dtype), 0.5, cap, True)
+    np.testing.assert_allclose(fisher.pack_parameters(h), whole, rtol=1e-11, atol=1e-14 * float(jnp.max(whole)))
 
 
 def test_map_chunks_keeps_order_whatever_the_workers():
