@@ -12,6 +12,7 @@ from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diago
 from .frames import Frame, read_frames, write_frames
 from .gaussians import MIN_CAPACITY, Gaussians, bucket_capacity
 from .groundtruth import RGBDRenderer, free_space, sample_candidate_cameras, surface_distance
+from .mapping import Mapper, MappingConfig, MappingStep, fit_views
 from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
 from .policies import POLICIES, PolicyConfig, Selection, TrainState, select, train_state
@@ -59,6 +60,11 @@ __all__ = [
     "pair_capacity",
     "render",
     "render_features",
+    # mapping
+    "Mapper",
+    "MappingConfig",
+    "MappingStep",
+    "fit_views",
     # risk and evaluation
     "avar",
     "value_at_risk",

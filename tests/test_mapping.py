@@ -1,10 +1,70 @@
-"""Mapping initialization: unprojected Gaussians land on the observed surface."""
+"""Mapping (SPEC 5): initialization, densification, the optimistix fit, the Mapper's state, resume and errors."""
 
+import dataclasses
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from raem_jax import look_at, render
-from raem_jax.mapping import unproject
+from raem_jax import Frame, Gaussians, look_at, render, render_features
+from raem_jax.config import ConfigError, load_config
+from raem_jax.mapping import (
+    Mapper,
+    MappingConfig,
+    MappingError,
+    View,
+    Window,
+    densify_mask,
+    fit,
+    fit_views,
+    fitting,
+    loss_terms,
+    unproject,
+    window_views,
+)
+from raem_jax.render import pair_capacity
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+def _wall(n=12, sigma=0.03, seed=0, dtype=jnp.float64) -> Gaussians:
+    """A rough wall of n x n Gaussians 3 m ahead (depths jittered by +-8 cm, so no two neighbors tie in depth order)."""
+    rng = np.random.default_rng(seed)
+    xs, ys = np.meshgrid(np.linspace(-0.6, 0.6, n), np.linspace(-0.6, 0.6, n))
+    means = np.c_[xs.ravel(), ys.ravel(), 3.0 + rng.uniform(-0.08, 0.08, n * n)]
+    return Gaussians.create(means, sigma, rng.uniform(0.6, 0.9, n * n), rng.uniform(0.1, 0.9, (n * n, 3)), capacity=1024, dtype=dtype)
+
+
+EYES = [(-0.6, -0.4, 0.0), (0.6, -0.4, 0.0), (0.0, 0.6, 0.0), (0.0, 0.0, 0.0)]
+
+
+def _camera(eye, size, fov_deg=40.0):
+    return look_at(eye, [0.0, 0.0, 3.0], up=[0.0, -1.0, 0.0], width=size, height=size, fov_deg=fov_deg)
+
+
+def _frames(size=16, count=4) -> list[Frame]:
+    """Frames of a dense wall (sigma 6 cm) that fills the view: rgb as uint8, normalized depth."""
+    truth = _wall(sigma=0.06)
+    out = []
+    for eye in (EYES * 2)[:count]:
+        cam = _camera(np.asarray(eye) * 0.3, size, fov_deg=20.0)
+        r = render(truth, cam)
+        rgb = np.clip(np.round(np.asarray(r.rgb) * 255.0), 0, 255).astype(np.uint8)
+        depth = np.where(np.asarray(r.silhouette) > 0.5, np.asarray(r.depth / r.silhouette), 0.0).astype(np.float32)
+        out.append(Frame(rgb, depth, cam))
+    return out
+
+
+#: One small config for every Mapper test (so they share one compiled step).
+SMALL = MappingConfig(iterations=4, window=2)
+
+
+def _same(a: Gaussians, b: Gaussians) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+# ----------------------------------------------------------------------------- initialization
 
 
 @pytest.mark.parametrize("stride", [1, 3])
@@ -22,9 +82,21 @@ def test_unprojected_centers_project_to_pixel_centers(stride):
     uv, z = cam.project(g.means)
     np.testing.assert_allclose(np.asarray(uv), np.c_[uu[ok] + 0.5, vv[ok] + 0.5], atol=1e-6)
     np.testing.assert_allclose(np.asarray(z), depth[vv, uu][ok], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(g.sigmas), depth[vv, uu][ok] / float(cam.fx), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(g.sigmas), stride * depth[vv, uu][ok] / float(cam.fx), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g.rgb), rgb[vv, uu][ok] / 255.0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(g.opacities), 0.5)
+
+
+def test_unproject_mask_keeps_only_masked_valid_pixels():
+    cam = look_at([0, 0, 1], [0, 1, 1], width=8, height=6)
+    depth = np.full((6, 8), 2.0, np.float32)
+    depth[0, :] = 0.0
+    mask = np.zeros((6, 8), bool)
+    mask[:3, :4] = True
+    g = unproject(np.zeros((6, 8, 3), np.uint8), depth, cam, mask=mask)
+    uv, _ = cam.project(g.means)
+    expected = [(u + 0.5, v + 0.5) for v in range(1, 3) for u in range(4)]
+    np.testing.assert_allclose(np.asarray(uv), expected, atol=1e-6)
 
 
 def test_rendered_depth_of_unprojected_view_is_close():
@@ -39,9 +111,271 @@ def test_rendered_depth_of_unprojected_view_is_close():
     np.testing.assert_allclose(np.asarray(out.depth / out.silhouette)[inner], 3.0, rtol=1e-3)
 
 
-def test_bad_input():
+def test_unproject_bad_input():
     cam = look_at([0, 0, 1], [0, 1, 1], width=8, height=8)
     with pytest.raises(ValueError, match="do not match"):
         unproject(np.zeros((8, 8, 3)), np.ones((4, 8)), cam)
     with pytest.raises(ValueError, match="stride"):
         unproject(np.zeros((8, 8, 3)), np.ones((8, 8)), cam, stride=0)
+
+
+# ----------------------------------------------------------------------------- densification
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_densify_mask_matches_pixelwise_rule(seed):
+    """The vectorized rule against a per-pixel loop of SPEC 5's wording."""
+    rng = np.random.default_rng(seed)
+    h, w = 9, 11
+    depth = rng.uniform(1.0, 4.0, (h, w))
+    depth[rng.random((h, w)) < 0.2] = 0.0
+    sil = rng.uniform(0.0, 1.0, (h, w))
+    rendered = depth + rng.normal(0.0, 0.01, (h, w))
+    far = rng.random((h, w)) < 0.15
+    rendered[far] += rng.uniform(0.5, 2.0, far.sum())  # map surface far behind
+    got = densify_mask(sil, rendered, depth)
+    errors = sorted(abs(rendered[v, u] - depth[v, u]) for v in range(h) for u in range(w) if depth[v, u] > 0)
+    m = len(errors)
+    median = errors[m // 2] if m % 2 else 0.5 * (errors[m // 2 - 1] + errors[m // 2])
+    for v in range(h):
+        for u in range(w):
+            if depth[v, u] <= 0:
+                expect = False
+            else:
+                behind = rendered[v, u] > depth[v, u] and abs(rendered[v, u] - depth[v, u]) > 50 * median
+                expect = sil[v, u] < 0.5 or behind
+            assert got[v, u] == expect, (v, u)
+
+
+def test_densification_adds_gaussians_only_where_the_map_misses():
+    """A box in front of the mapped wall and an uncovered area gain Gaussians; invalid pixels never do."""
+    frames = _frames(size=16, count=1)
+    mapper = Mapper(dataclasses.replace(SMALL, iterations=80), seed=0)  # fitted well: depth errors of a few mm
+    mapper.add_frame(frames[0])
+    base = frames[0]
+    depth = base.depth.copy()
+    box = np.zeros(depth.shape, bool)
+    box[6:10, 6:10] = True
+    depth[box] = 1.5  # an obstacle 1.5 m in front of the 3 m wall: the map's depth is far behind
+    depth[0:3, 0:3] = 0.0  # no observation here
+    before = mapper.gaussians
+    out = render(before, base.camera)
+    expected = densify_mask(np.asarray(out.silhouette), np.asarray(out.depth), depth)
+    assert np.all(expected[box]) and not np.any(expected[0:3, 0:3])
+    step = mapper.add_frame(Frame(base.rgb, depth, base.camera))
+    assert step.added == int(expected.sum()) and step.added >= box.sum()
+    n0 = int(np.asarray(before.active_bool).sum())
+    new = mapper.gaussians.means[n0 : n0 + step.added]  # appended after the old ones (then fitted a little)
+    uv, z = base.camera.project(new)
+    cols, rows = np.floor(np.asarray(uv)).astype(int).T
+    assert np.all(expected[rows, cols])
+    np.testing.assert_allclose(np.sort(np.asarray(z))[: box.sum()], 1.5, atol=0.03)  # moved by the short fit
+
+
+def test_frame_without_valid_depth_adds_nothing_and_is_fitted_on_color():
+    frames = _frames(size=16, count=2)
+    mapper = Mapper(SMALL, seed=0)
+    mapper.add_frame(frames[0])
+    before = mapper.gaussians
+    blind = Frame(frames[1].rgb, np.zeros_like(frames[1].depth), frames[1].camera)
+    step = mapper.add_frame(blind)
+    assert step.added == 0
+    assert len(step.losses) == SMALL.iterations and step.losses[-1] < step.losses[0]
+    assert not np.array_equal(np.asarray(before.rgb), np.asarray(mapper.gaussians.rgb))
+    # the depth term is zero on this view: its loss is the color L1 alone
+    view = View(blind.camera, jnp.asarray(blind.rgb / 255.0), jnp.zeros((16, 16)), jnp.zeros((16, 16)))
+    l_rgb, l_depth, _ = loss_terms(before, Window.of([view]), 4096)
+    assert float(l_depth) == 0.0 and float(l_rgb) > 0
+
+
+# ----------------------------------------------------------------------------- the fit
+
+
+def test_window_padding_changes_neither_loss_nor_gradient():
+    g = _wall()
+    frames = _frames(size=16, count=2)
+    views = [View(f.camera, jnp.asarray(f.rgb / 255.0), jnp.asarray(f.depth, jnp.float64), jnp.asarray(f.depth > 0, jnp.float64)) for f in frames]
+    objective = fitting.Objective(4096, 0.5)
+    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    (a, _), ga = value_and_grad(g, Window.of(views))
+    (b, _), gb = value_and_grad(g, Window.of(views, 4))
+    np.testing.assert_allclose(float(a), float(b), rtol=1e-12)
+    for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-10, atol=1e-12)
+
+
+def _observed(g, cam) -> View:
+    """A view of g as the fit reads it (float rgb, depth ``sum w z``, valid where the silhouette > 0.5)."""
+    r = render(g, cam)
+    return View(cam, r.rgb, r.depth, (r.silhouette > 0.5).astype(g.dtype))
+
+
+def test_fit_recovers_a_known_scene():
+    """Perturbed centers (2 mm), colors and opacities come back: loss / 100, observed centers within 1 mm."""
+    truth = _wall()
+    n = 144
+    rng = np.random.default_rng(1)
+    active = np.asarray(truth.active)
+    start = dataclasses.replace(
+        truth,
+        means=truth.means + jnp.asarray(rng.normal(0.0, 0.002, (1024, 3)) * active[:, None]),
+        logit_opacities=truth.logit_opacities + jnp.asarray(rng.normal(0.0, 1.0, 1024) * active),
+        rgb=jnp.clip(truth.rgb + jnp.asarray(rng.normal(0.0, 0.2, (1024, 3))), 0.0, 1.0) * active[:, None],
+    )
+    cams = [_camera(e, 32) for e in EYES]
+    window = Window.of([_observed(truth, c) for c in cams])
+    cap = pair_capacity(truth, window.cameras, headroom=2.0)
+    coarse = MappingConfig(iterations=150, lr_means=1e-4, lr_rgb=5e-3, lr_logit_opacities=2e-2, lr_log_scales=1e-4)
+    fine = MappingConfig(iterations=250, lr_means=1e-5, lr_rgb=5e-4, lr_logit_opacities=2e-3, lr_log_scales=1e-5)
+    first = fit(start, lambda i: window, coarse, cap)
+    second = fit(first.gaussians, lambda i: window, fine, cap)
+    assert first.result == second.result == "max_steps_reached" and second.overflow == 0
+    assert second.losses[-1] < first.losses[0] / 100.0
+    # well observed: inside the wall's border (neighbors on every side) and with half a pixel's weight or
+    # more, summed over the pixels, in every one of the four views
+    seen = np.stack([np.asarray(render_features(truth, c, jnp.eye(1024)[:, :n])[1].sum((0, 1))) for c in cams])
+    inner = np.all(np.abs(np.asarray(truth.means)[:n, :2]) < 0.5, axis=1)
+    observed = inner & np.all(seen > 0.5, axis=0)
+    assert observed.sum() >= 64
+    err = np.linalg.norm(np.asarray(second.gaussians.means - truth.means)[:n], axis=1)
+    err0 = np.linalg.norm(np.asarray(start.means - truth.means)[:n], axis=1)
+    assert err0[observed].max() > 2e-3
+    assert err[observed].max() < 1e-3
+
+
+def test_window_rule():
+    for view in range(4):
+        assert window_views(0, view, 5, 3) == list(range(view + 1))
+    picks = [window_views(7, 9, i, 3) for i in range(200)]
+    assert all(len(p) == 4 and p[-1] == 9 and p[:-1] == sorted(set(p[:-1])) and max(p[:-1]) < 9 for p in picks)
+    assert picks == [window_views(7, 9, i, 3) for i in range(200)]  # seeded, reproducible
+    counts = np.bincount(np.concatenate([p[:-1] for p in picks]), minlength=9)
+    assert counts.min() > 40  # every earlier view is drawn (600 draws over 9 views)
+    assert window_views(8, 9, 0, 3) != window_views(7, 9, 0, 3) or window_views(8, 9, 1, 3) != window_views(7, 9, 1, 3)
+
+
+# ----------------------------------------------------------------------------- the Mapper
+
+
+def test_deterministic_and_resumable(tmp_path):
+    """The same frames, config and seed give bitwise the same map; save, restore and continue equals it too."""
+    frames = _frames(size=16, count=4)
+    full = Mapper(SMALL, seed=3)
+    for f in frames:
+        full.add_frame(f)
+    again = fit_views(frames, SMALL, seed=3)
+    assert _same(full.gaussians, again)
+
+    part = Mapper(SMALL, seed=3)
+    for f in frames[:2]:
+        part.add_frame(f)
+    part.save(tmp_path / "state.npz")
+    resumed = Mapper.restore(tmp_path / "state.npz")
+    assert resumed.config == SMALL and resumed.seed == 3 and len(resumed.frames) == 2
+    assert _same(resumed.gaussians, part.gaussians)
+    for f in frames[2:]:
+        resumed.add_frame(f)
+    assert _same(resumed.gaussians, full.gaussians)
+    assert [s.losses for s in resumed.steps] == [s.losses for s in full.steps]
+    assert [s.result for s in full.steps] == ["max_steps_reached"] * 4
+    assert list(tmp_path.iterdir()) == [tmp_path / "state.npz"]  # no temporary file left
+
+
+def test_one_compile_per_capacity_bucket(monkeypatch):
+    """No retrace per iteration or per view: the loss is traced once per capacity bucket and pair table."""
+    traces = []
+    original = fitting.loss_terms
+
+    def counting(g, window, cap):
+        traces.append((g.capacity, cap, window.rgb.shape))
+        return original(g, window, cap)
+
+    monkeypatch.setattr(fitting, "loss_terms", counting)
+    config = dataclasses.replace(SMALL, lr_means=SMALL.lr_means * 1.01)  # a config no other test compiled
+    mapper = Mapper(config, seed=0)
+    for f in _frames(size=16, count=5):
+        mapper.add_frame(f)
+    variants = {(s.capacity, s.pair_capacity) for s in mapper.steps}
+    assert len(variants) == 1
+    assert len(traces) == 1
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda f: Frame.__new__(Frame), "expected a Frame|rgb"),
+        (lambda f: _Raw(f.rgb[:8], f.depth, f.camera), "rgb must be uint8 of shape"),
+        (lambda f: _Raw(f.rgb.astype(np.float32) / 255, f.depth, f.camera), "rgb must be uint8"),
+        (lambda f: _Raw(f.rgb, f.depth[:, :8], f.camera), "depth must have shape"),
+        (lambda f: _Raw(f.rgb, np.where(f.depth > 0, np.nan, 0).astype(np.float32), f.camera), "NaN"),
+        (lambda f: _Raw(f.rgb, -f.depth, f.camera), "non-negative"),
+        (lambda f: _Raw(f.rgb, f.depth, _camera(EYES[0], 8)), "shape"),
+        (lambda f: "frame.png", "expected a Frame"),
+    ],
+)
+def test_bad_frames_are_refused_and_leave_the_state(change, message):
+    frames = _frames(size=16, count=1)
+    mapper = Mapper(SMALL, seed=0)
+    mapper.add_frame(frames[0])
+    g, steps = mapper.gaussians, mapper.steps
+    with pytest.raises(MappingError, match=message) as info:
+        mapper.add_frame(change(frames[0]))
+    assert "frame 1" in str(info.value)
+    assert mapper.gaussians is g and mapper.steps == steps and len(mapper.frames) == 1
+
+
+@dataclasses.dataclass
+class _Raw:
+    """A frame-like object that skips Frame's own checks (as a user's own type might)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera: object
+
+
+def test_nan_loss_names_view_and_iteration_and_keeps_the_map(monkeypatch):
+    frames = _frames(size=16, count=2)
+    mapper = Mapper(SMALL, seed=0)
+    mapper.add_frame(frames[0])
+    g = mapper.gaussians
+    real = fitting.compiled_steps
+
+    def poisoned(config, cap):
+        init, step = real(config, cap)
+        calls = []
+
+        def bad_step(g, state, window):
+            calls.append(1)
+            g, state, loss, over, done = step(g, state, window)
+            return g, state, loss * (jnp.nan if len(calls) == 3 else 1.0), over, done
+
+        return init, bad_step
+
+    monkeypatch.setattr(fitting, "compiled_steps", poisoned)
+    with pytest.raises(MappingError, match=r"frame 1: the loss became nan at iteration 2"):
+        mapper.add_frame(frames[1])
+    assert mapper.gaussians is g and len(mapper.frames) == 1 and len(mapper.steps) == 1
+
+
+def test_restore_refuses_other_files(tmp_path):
+    with pytest.raises(MappingError, match="not found"):
+        Mapper.restore(tmp_path / "missing.npz")
+    (tmp_path / "x.npz").write_bytes(b"not a zip")
+    with pytest.raises(MappingError, match="not a saved mapper"):
+        Mapper.restore(tmp_path / "x.npz")
+    with pytest.raises(MappingError, match="does not exist"):
+        Mapper(SMALL).save(tmp_path / "nope" / "state.npz")
+
+
+def test_config_from_toml_is_strict():
+    cfg = load_config(MappingConfig, "iterations = 30\nlr_means = 1e-3\nwindow = 2\n")
+    assert (cfg.iterations, cfg.lr_means, cfg.window, cfg.depth_weight) == (30, 1e-3, 2, 0.5)
+    with pytest.raises(ConfigError, match="itertions"):
+        load_config(MappingConfig, "itertions = 30\n")
+    with pytest.raises(ConfigError, match="lr_rgb must be positive"):
+        load_config(MappingConfig, "lr_rgb = -1.0\n")
+    with pytest.raises(ConfigError, match="min_opacity"):
+        load_config(MappingConfig, "min_opacity = 1.5\n")
+    defaults = MappingConfig()
+    assert (defaults.iterations, defaults.depth_weight, defaults.lr_logit_opacities, defaults.lr_log_scales) == (60, 0.5, 0.05, 1e-3)
+    assert (defaults.silhouette_threshold, defaults.depth_error_factor, defaults.min_opacity, defaults.adam_eps) == (0.5, 50.0, 0.005, 1e-15)

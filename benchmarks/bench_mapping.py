@@ -1,0 +1,145 @@
+"""Mapping benchmark (issue 11): fit quality, the cost of one iteration, end-to-end time and memory.
+
+    .venv/bin/python benchmarks/bench_mapping.py [--scenes default,office,corridor] [--sizes 128,256]
+        [--views 6,11] [--iterations 60] [--heldout 4] [--repeats 5] [--seed 0]
+
+For every scene and image size it captures ``max(views)`` ground-truth RGB-D views as the
+experiment does (candidate poses around the path, in free space: ``sample_candidate_cameras``),
+fits them one by one with :class:`raem_jax.mapping.Mapper`, and after 6 and 11 views (``--views``)
+prints: training-view PSNR and depth L1 on valid pixels, held-out-view PSNR and depth L1 on
+covered pixels (rendered silhouette > 0.5), the Gaussian count, the mean closest-distance W2 along
+the path (SPEC 9) of the fitted map and of the unfitted one (the same densification, 0
+iterations), the wall time so far (compilation included) and peak RSS. Then, on the final map, one
+mapping iteration with a full window (4 views) against 4 forward renders of the same map, best of
+``--repeats``, alternating.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from common import machine, peak_rss_mb
+
+from raem_jax import metrics, risk
+from raem_jax.camera import unstack_cameras
+from raem_jax.frames import Frame
+from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance
+from raem_jax.mapping import Mapper, MappingConfig, Window, fitting
+from raem_jax.render import pair_capacity, render
+from raem_jax.scenes import procedural
+
+
+def capture(scene, n: int, seed: int, size: int) -> list[Frame]:
+    cams = unstack_cameras(sample_candidate_cameras(scene, n, seed=seed, width=size, height=size))
+    with RGBDRenderer(scene) as gt:
+        return [Frame(*gt.render(c), c) for c in cams]
+
+
+def psnr(a, b) -> float:
+    return float(-10.0 * np.log10(np.mean((np.asarray(a, np.float64) - b) ** 2)))
+
+
+def quality(g, frames: list[Frame], covered_only: bool) -> tuple[float, float]:
+    """Mean PSNR (dB) and depth L1 (cm) over the frames; on covered pixels when ``covered_only``."""
+    ps, ls = [], []
+    for f in frames:
+        out = render(g, f.camera)
+        rgb, depth, sil = (np.asarray(x, np.float64) for x in (out.rgb, out.depth, out.silhouette))
+        target = f.rgb / 255.0
+        valid = f.depth > 0
+        if covered_only:
+            covered = sil > 0.5
+            ps.append(psnr(rgb[covered], target[covered]) if covered.any() else float("nan"))
+            valid = valid & covered
+        else:
+            ps.append(psnr(rgb, target))
+        ls.append(100.0 * float(np.mean(np.abs(depth - f.depth)[valid])) if valid.any() else float("nan"))
+    return float(np.nanmean(ps)), float(np.nanmean(ls))
+
+
+def w2_mean(g, scene, d_hat) -> float:
+    obstacles = risk.obstacle_mask(g, scene.floor_height)
+    mu, sigma = metrics.closest_distance(scene.path, g.means, g.sigmas, obstacle_mask=obstacles)
+    return float(metrics.path_w2(mu, sigma, d_hat)[1])
+
+
+def iteration_ratio(mapper: Mapper, repeats: int) -> tuple[float, float, int]:
+    """Best times (ms) of one full-window iteration and of as many forward renders, and the window size."""
+    cfg, g = mapper.config, mapper.gaussians
+    size = cfg.window + 1
+    win = Window.of(mapper._views[-size:], size)
+    cap = pair_capacity(g, win.cameras, headroom=cfg.pair_headroom)
+    init, step_fn = fitting.compiled_steps(cfg, cap)
+    state = init(g, win)
+    forward = jax.jit(lambda g, c: render(g, c, pair_capacity=cap).rgb)
+
+    def step():
+        return step_fn(g, state, win)
+
+    jax.block_until_ready(forward(g, win.cameras))
+    jax.block_until_ready(step())
+    tf, ts = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(forward(g, win.cameras))
+        tf.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(step())
+        ts.append(time.perf_counter() - t)
+    return 1e3 * min(ts), 1e3 * min(tf), size
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default="default,office,corridor")
+    ap.add_argument("--sizes", default="128,256")
+    ap.add_argument("--views", default="6,11")
+    ap.add_argument("--iterations", type=int, default=60)
+    ap.add_argument("--heldout", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=None, help="densification stride (default: the config's)")
+    args = ap.parse_args()
+    checkpoints = sorted(int(v) for v in args.views.split(","))
+    print(f"# bench_mapping: {machine()}")
+    print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    ratios = []
+    for name in args.scenes.split(","):
+        scene = procedural(name)
+        d_hat = surface_distance(scene, scene.path)
+        for size in (int(s) for s in args.sizes.split(",")):
+            frames = capture(scene, checkpoints[-1], args.seed, size)
+            heldout = capture(scene, args.heldout, args.seed + 1000, size)
+            extra = {} if args.stride is None else {"stride": args.stride}
+            fitted = Mapper(MappingConfig(iterations=args.iterations, **extra), seed=args.seed)
+            raw = Mapper(MappingConfig(iterations=0, **extra), seed=args.seed)
+            fit_s = 0.0
+            for k, frame in enumerate(frames, start=1):
+                t = time.perf_counter()
+                fitted.add_frame(frame)
+                fit_s += time.perf_counter() - t
+                raw.add_frame(frame)
+                if k in checkpoints:
+                    g = fitted.gaussians
+                    tp, tl = quality(g, frames[:k], covered_only=False)
+                    hp, hl = quality(g, heldout, covered_only=True)
+                    n = int(np.asarray(g.active_bool).sum())
+                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {n} | "
+                          f"{w2_mean(g, scene, d_hat):.4f} | {w2_mean(raw.gaussians, scene, d_hat):.4f} | {fit_s:.1f} | {peak_rss_mb():.0f} |", flush=True)
+            ratios.append((name, size, *iteration_ratio(fitted, args.repeats), int(np.asarray(fitted.gaussians.active_bool).sum())))
+    print()
+    print("| scene | size | Gaussians | window V | one iteration ms | V forward renders ms | ratio (target <= 4.5) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, size, it_ms, fwd_ms, v, n in ratios:
+        print(f"| {name} | {size} | {n} | {v} | {it_ms:.0f} | {fwd_ms:.0f} | {it_ms / fwd_ms:.2f} |")
+
+
+if __name__ == "__main__":
+    jnp.zeros(())  # initialize the backend before timing
+    main()

@@ -1,0 +1,68 @@
+"""The mapping's settings (SPEC 5) as a frozen dataclass that :func:`raem_jax.config.load_config` reads."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+__all__ = ["MappingConfig"]
+
+
+@dataclasses.dataclass(frozen=True)
+class MappingConfig:
+    """SplaTAM-style fitting: iterations, loss weights, Adam rates, keyframe window, densify and prune rules.
+
+    The learning rates are per parameter (Adam, ``eps = 1e-15``). SplaTAM's mapping rates are
+    means 1e-4, rgb 2.5e-3, logit opacity 0.05, log sigma 1e-3; the defaults here take 3x on means
+    and rgb, which fitted the procedural rooms better at 60 iterations per view
+    (``docs/mapping.md`` has the calibration).
+    """
+
+    #: Adam steps per captured view (0: densify only, the unfitted unprojection).
+    iterations: int = 60
+    #: gamma in ``L = sum |rgb - rgb_obs| + gamma sum_valid |depth - depth_obs|``.
+    depth_weight: float = 0.5
+    lr_means: float = 3e-4
+    lr_rgb: float = 7.5e-3
+    lr_logit_opacities: float = 0.05
+    lr_log_scales: float = 1e-3
+    adam_eps: float = 1e-15
+    #: Earlier views beside the newest one in every iteration's loss (drawn anew each iteration).
+    window: int = 3
+    #: Densify where the rendered silhouette is below this.
+    silhouette_threshold: float = 0.5
+    #: ... or where the rendered depth is behind the observed one by more than this x the median error.
+    depth_error_factor: float = 50.0
+    #: Prune Gaussians whose opacity falls below this after a view's fit.
+    min_opacity: float = 0.005
+    #: Densify from every ``stride``-th pixel in each axis (sigma scales with it); 1 = every pixel.
+    stride: int = 1
+    #: Headroom of the pair table over the pairs the window's views need when it is sized.
+    pair_headroom: float = 1.5
+
+    def __post_init__(self):
+        for name in ("iterations", "window", "stride"):
+            v = getattr(self, name)
+            low = 0 if name in ("iterations", "window") else 1
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"MappingConfig.{name} must be an integer >= {low}, got {v!r}")
+        for name in ("depth_weight", "lr_means", "lr_rgb", "lr_logit_opacities", "lr_log_scales", "adam_eps",
+                     "silhouette_threshold", "depth_error_factor", "min_opacity", "pair_headroom"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"MappingConfig.{name} must be a finite number, got {v!r}")
+            if v < 0 or (v == 0 and name.startswith("lr_")):
+                raise ValueError(f"MappingConfig.{name} must be {'positive' if name.startswith('lr_') else 'non-negative'}, got {v!r}")
+        if not 0 < self.min_opacity < 1:
+            raise ValueError(f"MappingConfig.min_opacity must lie in (0, 1), got {self.min_opacity!r}")
+        if self.pair_headroom < 1:
+            raise ValueError(f"MappingConfig.pair_headroom must be >= 1, got {self.pair_headroom!r}")
+
+    def learning_rates(self) -> dict[str, float]:
+        """Adam's learning rate per trainable field of :class:`~raem_jax.Gaussians`."""
+        return {
+            "means": self.lr_means,
+            "rgb": self.lr_rgb,
+            "logit_opacities": self.lr_logit_opacities,
+            "log_scales": self.lr_log_scales,
+        }
