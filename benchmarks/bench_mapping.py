@@ -17,7 +17,9 @@ mapping iteration with a full window (4 views) against 4 forward renders of the 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
+import tomllib
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +28,7 @@ import numpy as np
 from common import machine, peak_rss_mb
 
 from raem_jax import metrics, risk
+from raem_jax.config import load_config
 from raem_jax.camera import unstack_cameras
 from raem_jax.frames import Frame
 from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance
@@ -94,6 +97,11 @@ def iteration_ratio(mapper: Mapper, repeats: int) -> tuple[float, float, int]:
     return 1e3 * min(ts), 1e3 * min(tf), size
 
 
+def _value(text: str):
+    """A --set value as TOML reads it (numbers, booleans, strings)."""
+    return tomllib.loads(f"v = {text}")["v"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="default,office,corridor")
@@ -103,10 +111,14 @@ def main() -> None:
     ap.add_argument("--heldout", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--stride", type=int, default=None, help="densification stride (default: the config's)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a MappingConfig field (repeatable), e.g. --set stride=2 --set lr_means=1e-3")
+    ap.add_argument("--no-ratio", action="store_true", help="skip the iteration / forward-render ratio")
     args = ap.parse_args()
     checkpoints = sorted(int(v) for v in args.views.split(","))
+    config = load_config(MappingConfig, {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     print(f"# bench_mapping: {machine()}")
+    print(f"# {config}")
     print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     ratios = []
@@ -116,9 +128,8 @@ def main() -> None:
         for size in (int(s) for s in args.sizes.split(",")):
             frames = capture(scene, checkpoints[-1], args.seed, size)
             heldout = capture(scene, args.heldout, args.seed + 1000, size)
-            extra = {} if args.stride is None else {"stride": args.stride}
-            fitted = Mapper(MappingConfig(iterations=args.iterations, **extra), seed=args.seed)
-            raw = Mapper(MappingConfig(iterations=0, **extra), seed=args.seed)
+            fitted = Mapper(dataclasses.replace(config, iterations=args.iterations), seed=args.seed)
+            raw = Mapper(dataclasses.replace(config, iterations=0), seed=args.seed)
             fit_s = 0.0
             for k, frame in enumerate(frames, start=1):
                 t = time.perf_counter()
@@ -132,7 +143,8 @@ def main() -> None:
                     n = int(np.asarray(g.active_bool).sum())
                     print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {n} | "
                           f"{w2_mean(g, scene, d_hat):.4f} | {w2_mean(raw.gaussians, scene, d_hat):.4f} | {fit_s:.1f} | {peak_rss_mb():.0f} |", flush=True)
-            ratios.append((name, size, *iteration_ratio(fitted, args.repeats), int(np.asarray(fitted.gaussians.active_bool).sum())))
+            if not args.no_ratio:
+                ratios.append((name, size, *iteration_ratio(fitted, args.repeats), int(np.asarray(fitted.gaussians.active_bool).sum())))
     print()
     print("| scene | size | Gaussians | window V | one iteration ms | V forward renders ms | ratio (target <= 4.5) |")
     print("|---|---|---|---|---|---|---|")

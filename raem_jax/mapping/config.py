@@ -39,6 +39,8 @@ class MappingConfig:
     stride: int = 1
     #: Headroom of the pair table over the pairs the window's views need when it is sized.
     pair_headroom: float = 1.5
+    #: When the map outgrows its capacity, the new bucket holds at least this x its Gaussians.
+    capacity_headroom: float = 1.5
 
     def __post_init__(self):
         for name in ("iterations", "window", "stride"):
@@ -47,7 +49,7 @@ class MappingConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"MappingConfig.{name} must be an integer >= {low}, got {v!r}")
         for name in ("depth_weight", "lr_means", "lr_rgb", "lr_logit_opacities", "lr_log_scales", "adam_eps",
-                     "silhouette_threshold", "depth_error_factor", "min_opacity", "pair_headroom"):
+                     "silhouette_threshold", "depth_error_factor", "min_opacity", "pair_headroom", "capacity_headroom"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"MappingConfig.{name} must be a finite number, got {v!r}")
@@ -55,8 +57,9 @@ class MappingConfig:
                 raise ValueError(f"MappingConfig.{name} must be {'positive' if name.startswith('lr_') else 'non-negative'}, got {v!r}")
         if not 0 < self.min_opacity < 1:
             raise ValueError(f"MappingConfig.min_opacity must lie in (0, 1), got {self.min_opacity!r}")
-        if self.pair_headroom < 1:
-            raise ValueError(f"MappingConfig.pair_headroom must be >= 1, got {self.pair_headroom!r}")
+        for name in ("pair_headroom", "capacity_headroom"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"MappingConfig.{name} must be >= 1, got {getattr(self, name)!r}")
 
     def learning_rates(self) -> dict[str, float]:
         """Adam's learning rate per trainable field of :class:`~raem_jax.Gaussians`."""

@@ -79,11 +79,20 @@ class Window(eqx.Module):
 
 
 def loss_terms(g: Gaussians, window: Window, pair_capacity: int) -> tuple[Array, Array, Int[Array, ""]]:
-    """The weighted color and depth L1 sums over the window's views, and the truncated tiles of their renders."""
-    out = render(g, window.cameras, pair_capacity=pair_capacity)
-    l_rgb = jnp.sum(jnp.abs(out.rgb - window.rgb), axis=(1, 2, 3))
-    l_depth = jnp.sum(window.valid * jnp.abs(out.depth - window.depth), axis=(1, 2))
-    return window.weight @ l_rgb, window.weight @ l_depth, jnp.sum(out.overflow)
+    """The weighted color and depth L1 sums over the window's views, and the truncated tiles of their renders.
+
+    The views are rendered one after another (``lax.map``), not batched with ``vmap``: the
+    gradient of a batched render was slower on the CPU backend (``docs/benchmarks.md``).
+    """
+
+    def one(view):
+        out = render(g, view.cameras, pair_capacity=pair_capacity)
+        l_rgb = jnp.sum(jnp.abs(out.rgb - view.rgb))
+        l_depth = jnp.sum(view.valid * jnp.abs(out.depth - view.depth))
+        return view.weight * l_rgb, view.weight * l_depth, out.overflow
+
+    l_rgb, l_depth, overflow = jax.lax.map(one, window)
+    return jnp.sum(l_rgb), jnp.sum(l_depth), jnp.sum(overflow)
 
 
 class Objective(eqx.Module):

@@ -9,9 +9,10 @@
    loss over the keyframe window :func:`~raem_jax.mapping.window_views` ``(seed, k, i)``;
 3. *prune*: deactivate Gaussians with opacity below ``config.min_opacity``.
 
-Capacities grow in power-of-two buckets (:meth:`Gaussians.append`), so one compiled step serves a
-bucket and window size. The renders' pair table is sized once per bucket from every captured view
-with ``config.pair_headroom`` and only grows: when a fit reports truncated tiles, the table is
+Capacities grow in power-of-two buckets (:meth:`Gaussians.append`), at least
+``config.capacity_headroom`` times the Gaussians when the map outgrows one, so one compiled step
+serves a bucket over several views (windows are padded to a fixed size). The renders' pair table is sized per bucket from every captured view with
+``config.pair_headroom`` and resized only when the views come to need more than it holds: when a fit reports truncated tiles, the table is
 doubled and the view refitted from the map before it. Nothing of the mapper changes until a view
 has been fitted: a bad frame or a non-finite loss raises and leaves the state as it was.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import time
@@ -156,13 +158,17 @@ class Mapper:
     def _densify(self, frame: Frame) -> Gaussians:
         cfg, g = self.config, self._gaussians
         if not self._frames:
-            new = unproject(frame.rgb, frame.depth, frame.camera, stride=cfg.stride, dtype=self.dtype)
-            return g if new.capacity == 0 else g.append(new)
-        out = render(g, frame.camera)
-        mask = densify_mask(np.asarray(out.silhouette), np.asarray(out.depth), frame.depth,
-                            silhouette_threshold=cfg.silhouette_threshold, depth_error_factor=cfg.depth_error_factor)
+            mask = None
+        else:
+            out = render(g, frame.camera)
+            mask = densify_mask(np.asarray(out.silhouette), np.asarray(out.depth), frame.depth,
+                                silhouette_threshold=cfg.silhouette_threshold, depth_error_factor=cfg.depth_error_factor)
         new = unproject(frame.rgb, frame.depth, frame.camera, stride=cfg.stride, mask=mask, dtype=self.dtype)
-        return g if new.capacity == 0 else g.append(new)
+        if new.capacity == 0:
+            return g
+        total = int(np.asarray(g.active_bool).sum()) + new.capacity
+        grow = total > g.capacity  # a new bucket: leave room for the next views (one compile fewer)
+        return g.append(new, min_capacity=math.ceil(total * cfg.capacity_headroom) if grow else MIN_CAPACITY)
 
     def add_frame(self, frame: Frame, *, on_iteration: Callable[[int, float], None] | None = None) -> MappingStep:
         """Densify from ``frame``, fit the map for ``config.iterations`` steps, prune; the step's record.
@@ -179,7 +185,9 @@ class Mapper:
         after_densify = int(np.asarray(g.active_bool).sum())
         views = self._views + [self._view(frame)]
         cameras = stack_cameras([v.camera for v in views])
-        cap = max(self._pair_capacity.get(g.capacity, 0), pair_capacity(g, cameras, headroom=cfg.pair_headroom))
+        cap = self._pair_capacity.get(g.capacity, 0)
+        if pair_capacity(g, cameras) > cap:  # the bucket's table is too small for the views now: resize it
+            cap = pair_capacity(g, cameras, headroom=cfg.pair_headroom)
 
         def window_at(i: int) -> Window:
             return Window.of([views[j] for j in window_views(self.seed, k, i, cfg.window)], cfg.window + 1)
