@@ -48,6 +48,7 @@ case "$cmd" in
   setup) setup ;;
   demo) setup; exec "$VENV/bin/raem" demo "$@" ;;
   test) setup; exec "$VENV/bin/python" -m pytest "$@" ;;
+  lint) setup; exec "$VENV/bin/ruff" check . "$@" ;;
   bench) setup; for b in benchmarks/bench_*.py; do "$VENV/bin/python" "$b" "$@"; done ;;
-  *) echo "usage: bash dev.sh {demo|test|setup|bench} [args...]" >&2; exit 2 ;;
+  *) echo "usage: bash dev.sh {demo|test|lint|setup|bench} [args...]" >&2; exit 2 ;;
 esac

@@ -23,7 +23,6 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from common import surface_map, synthetic_volume  # the renderer benchmark's scenes (benchmarks/ is on sys.path)
-
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.groundtruth import sample_candidate_cameras

@@ -27,7 +27,6 @@ def run_case(kind: str, n: int, cap: int | None, repeats: int) -> dict:
     import jax.numpy as jnp
 
     from common import benchmark_camera, best_time, peak_rss_mb, surface_map, synthetic_volume, timed_first_call
-
     from raem_jax import pair_capacity, render
 
     if kind == "surface":
@@ -68,7 +67,6 @@ def run_peer(name: str, path: str, n: int, repeats: int) -> dict:
 
     from common import benchmark_camera, best_time, peak_rss_mb, synthetic_volume, timed_first_call
     from peers import load_peer
-
     from raem_jax import render
 
     g, cam = synthetic_volume(n), benchmark_camera()

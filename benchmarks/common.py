@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from raem_jax import Camera, Gaussians
-from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras
 from raem_jax.camera import unstack_cameras
+from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras
 from raem_jax.mapping import unproject
 from raem_jax.scenes import procedural
 

@@ -250,7 +250,6 @@ def _convention_check(renderers) -> None:
 def _bench(renderers, n: int, repeats: int) -> None:
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from common import benchmark_camera, best_time, machine, synthetic_volume, timed_first_call
-
     from raem_jax import pair_capacity
 
     g, cam = synthetic_volume(n), benchmark_camera()

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._checks import float_leaf, is_traced
+
 __all__ = [
     "Camera",
     "look_at",
@@ -28,25 +30,16 @@ __all__ = [
 OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _float_leaf(x):
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
-
-
 class Camera(eqx.Module):
     """A pinhole camera: intrinsics in pixels, world-to-camera pose, static image size (SPEC 4)."""
 
-    fx: Float[Array, "*batch"] = eqx.field(converter=_float_leaf)
-    fy: Float[Array, "*batch"] = eqx.field(converter=_float_leaf)
-    cx: Float[Array, "*batch"] = eqx.field(converter=_float_leaf)
-    cy: Float[Array, "*batch"] = eqx.field(converter=_float_leaf)
+    fx: Float[Array, "*batch"] = eqx.field(converter=float_leaf)
+    fy: Float[Array, "*batch"] = eqx.field(converter=float_leaf)
+    cx: Float[Array, "*batch"] = eqx.field(converter=float_leaf)
+    cy: Float[Array, "*batch"] = eqx.field(converter=float_leaf)
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
-    w2c: Float[Array, "*batch 4 4"] = eqx.field(converter=_float_leaf)
+    w2c: Float[Array, "*batch 4 4"] = eqx.field(converter=float_leaf)
     near: float = eqx.field(static=True, default=0.01)
     far: float = eqx.field(static=True, default=100.0)
 
@@ -61,11 +54,11 @@ class Camera(eqx.Module):
             raise ValueError(f"Camera: w2c must have shape (..., 4, 4), got {self.w2c.shape}")
         leaves = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "w2c": self.w2c}
         for name, leaf in leaves.items():
-            if _is_concrete(leaf) and not bool(np.all(np.isfinite(np.asarray(leaf)))):
+            if not is_traced(leaf) and not bool(np.all(np.isfinite(np.asarray(leaf)))):
                 raise ValueError(f"Camera: {name} contains NaN or inf")
         for name in ("fx", "fy"):
             leaf = leaves[name]
-            if _is_concrete(leaf) and not bool(np.all(np.asarray(leaf) > 0)):
+            if not is_traced(leaf) and not bool(np.all(np.asarray(leaf) > 0)):
                 raise ValueError(f"Camera: focal length {name} must be positive, got {np.asarray(leaf)}")
 
     # ------------------------------------------------------------------ geometry

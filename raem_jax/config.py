@@ -111,13 +111,24 @@ def _build(cls: type[T], table: Mapping, where: str) -> T:
     except ConfigError:
         raise
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where or cls.__name__}: {e}") from e
+        msg = str(e)
+        own = f"{cls.__name__}: "
+        if msg.startswith(own):  # the dataclass named itself: one prefix, not two
+            msg = msg[len(own):]
+        raise ConfigError(f"{where or cls.__name__}: {msg}") from None
+
+
+def _looks_like_path(source) -> bool:
+    """A one-line string that is not TOML text (no ``=``, no table header) names a file."""
+    return isinstance(source, str) and "\n" not in source and "=" not in source and not source.lstrip().startswith("[")
 
 
 def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None, *, section: str | None = None) -> T:
     """Build the frozen dataclass ``cls`` from a TOML file, a TOML string or a mapping, strictly.
 
     ``None`` gives the defaults. ``section`` picks one table of the document (e.g. ``"risk"``).
+    A string is TOML text when it holds a newline, an ``=`` or a table header, and a file name
+    otherwise (any suffix; the file is read as TOML).
     """
     if not (dataclasses.is_dataclass(cls) and isinstance(cls, type)):
         raise TypeError(f"load_config: {cls!r} is not a dataclass type")
@@ -127,7 +138,7 @@ def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None,
         table = source
     else:
         text, origin = None, None
-        if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
+        if isinstance(source, os.PathLike) or _looks_like_path(source):
             path = Path(source)
             if not path.is_file():
                 raise ConfigError(f"config file not found: {path}")

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float, UInt8
 
+from ._checks import MissingFileError
 from .camera import Camera
-from .scenes.load import MissingFileError
 
 __all__ = [
     "Frame",

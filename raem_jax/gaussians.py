@@ -15,11 +15,14 @@ scale, the isotropic radius the renderer uses.
 from __future__ import annotations
 
 import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
+
+from ._checks import float_leaf, is_traced, pow2_ceil
 
 __all__ = [
     "Gaussians",
@@ -39,11 +42,7 @@ def bucket_capacity(n: int, *, min_capacity: int = MIN_CAPACITY) -> int:
     """The capacity bucket holding ``n`` Gaussians: the smallest power of two >= max(n, min_capacity)."""
     if n < 0:
         raise ValueError(f"bucket_capacity: n must be non-negative, got {n}")
-    cap = max(int(min_capacity), 1)
-    cap = 1 << (cap - 1).bit_length()
-    while cap < n:
-        cap *= 2
-    return cap
+    return pow2_ceil(max(int(n), int(min_capacity), 1))
 
 
 def quat_to_rotmat(quats: Float[Array, "n 4"]) -> Float[Array, "n 3 3"]:
@@ -58,25 +57,27 @@ def quat_to_rotmat(quats: Float[Array, "n 4"]) -> Float[Array, "n 3 3"]:
     return jnp.stack(rows, -2)
 
 
-def _as_float(x):
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
-
-
 def _check_finite(name: str, x) -> None:
-    if x is None or isinstance(x, jax.core.Tracer):
+    if x is None or is_traced(x):
         return
     if not bool(np.all(np.isfinite(np.asarray(x)))):
         raise ValueError(f"Gaussians: {name} contains NaN or inf")
 
 
+class _Count(int):
+    """An ``int`` that also answers a call with itself (``num_active`` was a method)."""
+
+    def __call__(self) -> int:
+        return int(self)
+
+
 class Gaussians(eqx.Module):
     """Isotropic Gaussians (SPEC 3): centers, log std-devs, opacity logits, colors, active mask."""
 
-    means: Float[Array, "n 3"] = eqx.field(converter=_as_float)
-    log_scales: Float[Array, " n"] = eqx.field(converter=_as_float)
-    logit_opacities: Float[Array, " n"] = eqx.field(converter=_as_float)
-    rgb: Float[Array, "n 3"] = eqx.field(converter=_as_float)
+    means: Float[Array, "n 3"] = eqx.field(converter=float_leaf)
+    log_scales: Float[Array, " n"] = eqx.field(converter=float_leaf)
+    logit_opacities: Float[Array, " n"] = eqx.field(converter=float_leaf)
+    rgb: Float[Array, "n 3"] = eqx.field(converter=float_leaf)
     active: Float[Array, " n"] | None = None
     log_scales_xyz: Float[Array, "n 3"] | None = None
     quats: Float[Array, "n 4"] | None = None
@@ -183,9 +184,14 @@ class Gaussians(eqx.Module):
         """Boolean active mask."""
         return self.mask > 0.5
 
+    @property
     def num_active(self) -> int:
-        """Number of active Gaussians (concrete; not for use under jit)."""
-        return int(np.asarray(self.active_bool).sum())
+        """Number of active Gaussians, a property like :attr:`capacity` (concrete; not under jit).
+
+        The value is an ``int``; calling it (``g.num_active()``, the older method form) returns the
+        same number, so existing callers keep working.
+        """
+        return _Count(int(np.asarray(self.active_bool).sum()))
 
     @property
     def sigmas(self) -> Float[Array, " n"]:

@@ -11,10 +11,13 @@ without NaN: equal means (both +inf) contribute 0, otherwise an infinite mean gi
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from . import risk as _risk
-from .risk import _arr, _float_dtype, _no_nan, _sigma, path_risk
+from .gaussians import Gaussians
+from .risk import map_spread, path_risk
+from .risk.stats import stats_at_index
+from .risk.validate import as_dtype, check_no_nan, check_sigma, float_dtype
 
 __all__ = ["w2_normal", "closest_distance", "path_w2"]
 
@@ -27,16 +30,16 @@ def _w2(mu, sigma, mu_hat, sigma_hat):
 def w2_normal(mu: ArrayLike, sigma: ArrayLike, mu_hat: ArrayLike, sigma_hat: ArrayLike) -> Float[Array, "..."]:
     """W2(N(mu, sigma^2), N(mu_hat, sigma_hat^2)) = sqrt((mu - mu_hat)^2 + (sigma - sigma_hat)^2)."""
     fn = "w2_normal"
-    dt = _float_dtype(mu, sigma, mu_hat, sigma_hat)
-    mu, mu_hat = _no_nan(fn, "mu", mu), _no_nan(fn, "mu_hat", mu_hat)
-    sigma, sigma_hat = _sigma(fn, "sigma", sigma), _sigma(fn, "sigma_hat", sigma_hat)
-    return _w2(*(_arr(x, dt) for x in (mu, sigma, mu_hat, sigma_hat)))
+    dt = float_dtype(mu, sigma, mu_hat, sigma_hat)
+    mu, mu_hat = check_no_nan(fn, "mu", mu), check_no_nan(fn, "mu_hat", mu_hat)
+    sigma, sigma_hat = check_sigma(fn, "sigma", sigma), check_sigma(fn, "sigma_hat", sigma_hat)
+    return _w2(*(as_dtype(x, dt) for x in (mu, sigma, mu_hat, sigma_hat)))
 
 
 def closest_distance(
     waypoints: Float[ArrayLike, "k 3"],
-    means: Float[ArrayLike, "n 3"],
-    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"],
+    means: Gaussians | Float[ArrayLike, "n 3"],
+    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"] | None = None,
     eps: ArrayLike = 0.1,
     *,
     obstacle_mask: Bool[ArrayLike, " n"] | None = None,
@@ -44,28 +47,19 @@ def closest_distance(
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
     """(mu_k, sigma_k) of d(p_k, x_i*) for the AV@R-closest Gaussian i* (SPEC 9).
 
+    ``means`` is a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic) or
+    the centers with ``sigmas_or_covariances``, as in :func:`raem_jax.risk.path_risk`.
     mu_k = ||mu_i* - p_k||; sigma_k its directional standard deviation. A waypoint with no
     obstacle Gaussian gets (+inf, 0).
     """
+    if isinstance(means, Gaussians):
+        if sigmas_or_covariances is not None and np.ndim(sigmas_or_covariances) == 0:
+            eps, sigmas_or_covariances = sigmas_or_covariances, None
+        if sigmas_or_covariances is not None:
+            raise ValueError("closest_distance: given a Gaussians, pass no sigmas_or_covariances (they come from the map)")
+        means, sigmas_or_covariances = means.means, map_spread(means)
     _, index = path_risk(waypoints, means, sigmas_or_covariances, eps, obstacle_mask=obstacle_mask, method=method)
-    dt = _float_dtype(waypoints, means, sigmas_or_covariances)
-    p = _arr(waypoints, dt)
-    m = _arr(means, dt)
-    g = _arr(sigmas_or_covariances, dt)
-    safe = jnp.maximum(index, 0)
-    sel = g[safe]
-    aniso = g.ndim == 3
-    if aniso:
-        c6 = _risk._sym6(sel)
-        lmax, _ = _risk._eig_extremes(c6)
-        params = (*c6, jnp.maximum(lmax, 0))
-    else:
-        params = (sel,)
-    q = m[safe]
-    zero = _risk._runtime_zero(p) if p.size else jnp.zeros((), dt)
-    mu, sigma = _risk._pair_stats(p[:, 0], p[:, 1], p[:, 2], q[:, 0], q[:, 1], q[:, 2], params, aniso, zero)
-    none = index < 0
-    return jnp.where(none, jnp.inf, mu), jnp.where(none, jnp.zeros_like(sigma), sigma)
+    return stats_at_index(np.asarray(waypoints) if isinstance(waypoints, (list, tuple)) else waypoints, means, sigmas_or_covariances, index)
 
 
 def path_w2(
@@ -76,10 +70,10 @@ def path_w2(
 ) -> tuple[Float[Array, " k"], Float[Array, ""], Float[Array, ""]]:
     """W2 per waypoint, its mean over waypoints, and the joint sqrt(||mu - d_hat||^2 + ||sigma - sigma_hat||^2)."""
     fn = "path_w2"
-    dt = _float_dtype(mu, sigma, d_hat, sigma_hat)
-    mu, d_hat = _no_nan(fn, "mu", mu), _no_nan(fn, "d_hat", d_hat)
-    sigma, sigma_hat = _sigma(fn, "sigma", sigma), _sigma(fn, "sigma_hat", sigma_hat)
-    mu, sigma, d_hat, sigma_hat = (_arr(x, dt) for x in (mu, sigma, d_hat, sigma_hat))
+    dt = float_dtype(mu, sigma, d_hat, sigma_hat)
+    mu, d_hat = check_no_nan(fn, "mu", mu), check_no_nan(fn, "d_hat", d_hat)
+    sigma, sigma_hat = check_sigma(fn, "sigma", sigma), check_sigma(fn, "sigma_hat", sigma_hat)
+    mu, sigma, d_hat, sigma_hat = (as_dtype(x, dt) for x in (mu, sigma, d_hat, sigma_hat))
     if mu.ndim != 1 or sigma.shape != mu.shape or d_hat.shape != mu.shape:
         raise ValueError(f"path_w2: mu, sigma and d_hat must have the same shape (K,), got {mu.shape}, {sigma.shape}, {d_hat.shape}")
     if sigma_hat.ndim not in (0, 1) or (sigma_hat.ndim == 1 and sigma_hat.shape != mu.shape):

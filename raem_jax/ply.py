@@ -14,13 +14,16 @@ array, which common splat viewers open.
 Import reads binary little/big-endian and ascii files of SH degree 0 to 3, with extra
 properties, any property order, any numeric property types, and other elements before or after
 ``vertex``. Colour is ``rgb = 0.5 + SH_C0 * f_dc``, kept unclipped (as the renderer uses colours
-as given, and so that export then import returns the stored values exactly); clip it yourself
-where [0, 1] is needed. A scene comes back isotropic when every Gaussian's three log scales agree
+as given); clip it yourself where [0, 1] is needed. Export then import returns the float32 values
+of means, log scales, opacity logits and quaternions exactly; rgb goes through ``f_dc`` in
+float32, so about one value in six comes back off by a rounding step (at most 1e-7 absolute). A scene comes back isotropic when every Gaussian's three log scales agree
 up to float32 rounding and its rotation is the identity (q or -q); otherwise anisotropic, with
 ``log_scales_xyz``, normalized ``quats`` (w first; rows already unit to float32 rounding are kept
 as stored) and ``log_scales`` = the mean log scale.
-Every problem with a file (missing, not a PLY, missing properties, truncated data, NaN or
-infinite values) raises :class:`ValueError` naming the file.
+Every problem with a file (not a PLY, missing properties, truncated data, NaN or infinite
+values) raises :class:`ValueError` naming the file; a missing file (or, on export, a missing
+folder) raises :class:`~raem_jax._checks.MissingFileError`, both a ``FileNotFoundError`` and a
+``ValueError``, as :func:`raem_jax.scenes.load_scene` does.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
+from ._checks import MissingFileError
 from .gaussians import Gaussians
 
 __all__ = ["SH_C0", "PLY_PROPERTIES", "save_ply", "load_ply"]
@@ -99,6 +103,8 @@ def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
 def _atomic_write(path: str, payload: bytes) -> None:
     """Write ``payload`` to ``path`` via a temporary file in the same folder and a rename."""
     folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise MissingFileError(f"save_ply: the folder of {path!r} does not exist ({folder})")
     fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
@@ -272,7 +278,7 @@ def _read_vertices(path: str) -> dict[str, Float[np.ndarray, " n"]]:
         with open(path, "rb") as f:
             raw = f.read()
     except FileNotFoundError:
-        raise _fail(path, "no such file") from None
+        raise MissingFileError(f"load_ply({path!r}): no such file") from None
     except IsADirectoryError:
         raise _fail(path, "is a directory, not a PLY file") from None
     except OSError as err:

@@ -1,7 +1,10 @@
 """Next-best-view policies behind one interface (SPEC 7, 8): FisherRF, RaEM and the ablations.
 
-:func:`select` scores every candidate camera with the named policy and returns a
-:class:`Selection` ``(index, scores, mask_size, fell_back)``:
+A policy is one small registered object (:class:`Policy`, modeled on gsplat's strategies) with one
+signature: :meth:`Policy.radii` says where its mask M(p) reaches (``None``: unmasked) and
+:meth:`Policy.score` scores the candidates. Adding a policy is one subclass and one
+:func:`register_policy` call. :func:`select` scores every candidate camera with the named (or
+given) policy and returns a :class:`Selection` ``(index, scores, mask_size, fell_back)``:
 
 =====================  =========================================================================
 ``fisherrf``           EIG over all Gaussians (:func:`raem_jax.fisher.eig_scores`)
@@ -33,36 +36,28 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
-from . import fisher
-from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, tiles_to_image
-from . import risk
+from . import fisher, risk
+from ._checks import check_number, check_positive_int
 from .camera import Camera
 from .gaussians import Gaussians
+from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
 
 __all__ = [
     "POLICIES",
+    "Policy",
     "PolicyConfig",
     "Selection",
     "TrainState",
+    "get_policy",
     "policy_mask",
+    "policy_names",
     "ray_entropy_image",
     "ray_entropy_scores",
+    "register_policy",
     "select",
     "train_state",
 ]
 
-#: Policy names accepted by :func:`select`.
-POLICIES = (
-    "fisherrf",
-    "raem_fisherrf",
-    "uniform_radius",
-    "expected_distance",
-    "ray_entropy",
-    "raem_ray_entropy",
-    "random",
-)
-_MASKED = {"raem_fisherrf", "uniform_radius", "expected_distance", "raem_ray_entropy"}
-_FISHER = {"fisherrf", "raem_fisherrf", "uniform_radius", "expected_distance"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,14 +77,15 @@ class PolicyConfig:
     chunk: int = fisher.DEFAULT_CHUNK  # views per compiled chunk
 
     def __post_init__(self):
-        if not 0.0 < self.eps < 1.0:
-            raise ValueError(f"PolicyConfig: eps must lie in (0, 1), got {self.eps}")
+        fn = "PolicyConfig"
+        check_number(fn, "eps", self.eps, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
         for name in ("beta1", "lam", "scale"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"PolicyConfig: {name} must be positive, got {getattr(self, name)}")
+            check_number(fn, name, getattr(self, name), lo=0.0, lo_open=True)
         for name in ("beta2", "radius", "floor_margin", "min_opacity", "depth_weight"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"PolicyConfig: {name} must be non-negative, got {getattr(self, name)}")
+            check_number(fn, name, getattr(self, name), lo=0.0)
+        if self.floor_height is not None:
+            check_number(fn, "floor_height", self.floor_height)
+        check_positive_int(fn, "chunk", self.chunk)
 
 
 class TrainState(NamedTuple):
@@ -160,7 +156,7 @@ def ray_entropy_image(
     if not isinstance(camera, Camera) or camera.batch_shape:
         raise ValueError("ray_entropy_image: expected one unbatched Camera")
     cams = fisher.as_stacked("ray_entropy_image", camera, gaussians.dtype)
-    cap = fisher._resolve_pair_capacity("ray_entropy_image", gaussians, cams, pair_capacity)
+    cap = resolve_pair_capacity("ray_entropy_image", gaussians, cams, pair_capacity)
     return _entropy_chunk(gaussians, cams, fisher.kept_gaussians(gaussians, mask, fn="ray entropy"), cap)[0]
 
 
@@ -178,45 +174,186 @@ def ray_entropy_scores(
     if scale != 1.0:
         cams = cams.scaled(scale)
     cams = fisher.canonical_camera(cams, gaussians.dtype)
-    cap = fisher._resolve_pair_capacity("ray_entropy_scores", gaussians, cams, pair_capacity)
+    cap = resolve_pair_capacity("ray_entropy_scores", gaussians, cams, pair_capacity)
     keep = fisher.kept_gaussians(gaussians, mask, fn="ray entropy")
     parts = fisher.map_chunks(lambda c, _: jnp.sum(_entropy_chunk(gaussians, c, keep, cap), (1, 2)), cams, chunk)
     return jnp.concatenate(parts)[: cams.batch_shape[0]]
 
 
+# ---------------------------------------------------------------------------------- policies
+class Policy:
+    """A next-best-view policy: where its mask reaches and how it scores candidates.
+
+    Subclasses set :attr:`name` and override :meth:`score` (and :meth:`radii` for a masked policy);
+    :func:`register_policy` makes them selectable by name. Both methods take the same arguments in
+    every policy, so :func:`select` treats them alike.
+    """
+
+    #: The name :func:`select` knows the policy by.
+    name: str = ""
+
+    def radii(self, gaussians: Gaussians, path, obstacles, config: PolicyConfig):
+        """Masking radius per waypoint (K,) or a scalar for M(p); ``None`` for an unmasked policy."""
+        return None
+
+    def score(self, gaussians: Gaussians, cameras: Camera, state: TrainState | None, key, mask, config: PolicyConfig):
+        """Scores (C,) of the stacked candidate ``cameras``; ``mask`` is M(p), or None (unmasked)."""
+        raise NotImplementedError
+
+    @property
+    def masked(self) -> bool:
+        """Whether the policy restricts its score to M(p) (it overrides :meth:`radii`)."""
+        return type(self).radii is not Policy.radii
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
+
+
+class _EIG(Policy):
+    """FisherRF's expected information gain (:func:`raem_jax.fisher.eig_scores`)."""
+
+    def score(self, gaussians, cameras, state, key, mask, config):
+        if state is None or (state.h_train is None and state.cameras is None):
+            raise ValueError(f"select: policy {self.name!r} needs a TrainState with h_train or the captured cameras")
+        h_train = state.h_train
+        if h_train is None:
+            h_train = train_state(gaussians, state.cameras, depth_weight=config.depth_weight, chunk=config.chunk).h_train
+        return fisher.eig_scores(
+            gaussians, cameras, h_train, lam=config.lam, mask=mask, depth_weight=config.depth_weight,
+            scale=config.scale, chunk=config.chunk,
+        )  # fmt: skip
+
+
+class _RayEntropy(Policy):
+    """Sum over pixels of the ray entropy of the normalized weights (:func:`ray_entropy_scores`)."""
+
+    def score(self, gaussians, cameras, state, key, mask, config):
+        return ray_entropy_scores(gaussians, cameras, mask=mask, scale=config.scale, chunk=config.chunk)
+
+
+def _avar_radii(gaussians, path, obstacles, config, *, expected: bool = False):
+    """RaEM's radius ``beta1 exp(-beta2 alpha_k)``, alpha_k the AV@R risk (or E[d] with ``expected``)."""
+    if expected:  # AV@R with sigma = 0 is E[d]
+        spread = jnp.zeros(gaussians.capacity, gaussians.dtype)
+        alpha, _ = risk.path_risk(path, gaussians.means, spread, config.eps, obstacle_mask=obstacles)
+    else:  # the Gaussians themselves: full covariances where the map has them
+        alpha, _ = risk.path_risk(path, gaussians, eps=config.eps, obstacle_mask=obstacles)
+    return risk.masking_radius(alpha, config.beta1, config.beta2)
+
+
+class FisherRF(_EIG):
+    """EIG over all Gaussians."""
+
+    name = "fisherrf"
+
+
+class RaEMFisherRF(_EIG):
+    """EIG over M(p), radius ``beta1 exp(-beta2 alpha_k)``."""
+
+    name = "raem_fisherrf"
+
+    def radii(self, gaussians, path, obstacles, config):
+        return _avar_radii(gaussians, path, obstacles, config)
+
+
+class UniformRadius(_EIG):
+    """EIG over M(p) with the fixed radius ``config.radius`` at every waypoint."""
+
+    name = "uniform_radius"
+
+    def radii(self, gaussians, path, obstacles, config):
+        return config.radius
+
+
+class ExpectedDistance(_EIG):
+    """EIG over M(p), radius ``beta1 exp(-beta2 E[d]_k)``."""
+
+    name = "expected_distance"
+
+    def radii(self, gaussians, path, obstacles, config):
+        return _avar_radii(gaussians, path, obstacles, config, expected=True)
+
+
+class RayEntropy(_RayEntropy):
+    """Ray entropy over all Gaussians."""
+
+    name = "ray_entropy"
+
+
+class RaEMRayEntropy(_RayEntropy):
+    """Ray entropy of the masked Gaussians' weights, renormalized among them."""
+
+    name = "raem_ray_entropy"
+
+    def radii(self, gaussians, path, obstacles, config):
+        return _avar_radii(gaussians, path, obstacles, config)
+
+
+class Random(Policy):
+    """Uniform random scores from ``key``."""
+
+    name = "random"
+
+    def score(self, gaussians, cameras, state, key, mask, config):
+        if key is None:
+            raise ValueError("select: the random policy needs a PRNG key")
+        return jax.random.uniform(key, (cameras.batch_shape[0],), dtype=gaussians.dtype)
+
+
+_REGISTRY: dict[str, Policy] = {}
+
+
+def register_policy(policy: Policy) -> Policy:
+    """Make ``policy`` (an instance) selectable by its name; returns it. A name is registered once."""
+    if not isinstance(policy, Policy) or not policy.name:
+        raise TypeError(f"register_policy: expected a named Policy instance, got {policy!r}")
+    if policy.name in _REGISTRY:
+        raise ValueError(f"register_policy: a policy named {policy.name!r} is already registered")
+    _REGISTRY[policy.name] = policy
+    global POLICIES
+    POLICIES = tuple(_REGISTRY)
+    return policy
+
+
+def policy_names() -> tuple[str, ...]:
+    """The names of the registered policies, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def get_policy(policy: str | Policy) -> Policy:
+    """The registered policy of that name (a :class:`Policy` is returned as is)."""
+    if isinstance(policy, Policy):
+        return policy
+    if policy not in _REGISTRY:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {', '.join(_REGISTRY)}")
+    return _REGISTRY[policy]
+
+
+#: Names of the built-in policies (a snapshot; :func:`policy_names` includes later registrations).
+POLICIES: tuple[str, ...] = ()
+for _policy in (FisherRF(), RaEMFisherRF(), UniformRadius(), ExpectedDistance(), RayEntropy(), RaEMRayEntropy(), Random()):
+    register_policy(_policy)
+del _policy
+
+
 # ---------------------------------------------------------------------------------- masks
 def policy_mask(
-    name: str, gaussians: Gaussians, path: Float[Array, "k 3"], config: PolicyConfig = PolicyConfig()
+    name: str | Policy, gaussians: Gaussians, path: Float[Array, "k 3"], config: PolicyConfig = PolicyConfig()
 ) -> Bool[Array, " n"] | None:
     """The Gaussian mask M(p) of a masked policy (SPEC 7); None for an unmasked one."""
-    _check_name(name)
-    if name not in _MASKED:
+    policy = get_policy(name)
+    if not policy.masked:
         return None
     obstacles = risk.obstacle_mask(
         gaussians, config.floor_height, margin=config.floor_margin, min_opacity=config.min_opacity
     )
-    if name == "uniform_radius":
-        radii = config.radius
-    else:
-        if name == "expected_distance":
-            spread = jnp.zeros(gaussians.capacity, gaussians.dtype)  # AV@R with sigma = 0 is E[d]
-        elif gaussians.is_anisotropic:
-            spread = gaussians.covariances()
-        else:
-            spread = gaussians.sigmas
-        alpha, _ = risk.path_risk(path, gaussians.means, spread, config.eps, obstacle_mask=obstacles)
-        radii = risk.masking_radius(alpha, config.beta1, config.beta2)
+    radii = policy.radii(gaussians, path, obstacles, config)
     return risk.environment_mask(path, gaussians.means, radii, obstacle_mask=obstacles)
-
-
-def _check_name(name: str) -> None:
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
 
 
 # ---------------------------------------------------------------------------------- selection
 def select(
-    name: str,
+    name: str | Policy,
     gaussians: Gaussians,
     path: Float[Array, "k 3"],
     candidates: Camera | Sequence[Camera],
@@ -225,47 +362,36 @@ def select(
     *,
     config: PolicyConfig = PolicyConfig(),
 ) -> Selection:
-    """Score ``candidates`` with policy ``name`` and pick the best (SPEC 7, 8).
+    """Score ``candidates`` with a policy and pick the best (SPEC 7, 8).
 
-    ``state`` (H_train, captured views) is needed by the Fisher policies; when its ``h_train`` is
-    None it is accumulated from its ``cameras`` on ``gaussians``. ``key`` is needed by ``random``.
-    An empty RaEM mask falls back to the unmasked score (``fell_back=True``, ``mask_size=0``).
+    Arguments:
+        name: a registered policy name (:func:`policy_names`) or a :class:`Policy`.
+        gaussians: the current map.
+        path: the payload robot's waypoints (K, 3).
+        candidates: the candidate views: a list of cameras or a stacked camera.
+        state: H_train and the captured views, needed by the Fisher policies; when its
+            ``h_train`` is None it is accumulated from its ``cameras`` on ``gaussians``.
+        key: a PRNG key, needed by ``random``.
+        config: the policies' parameters (:class:`PolicyConfig`).
+
+    Returns:
+        ``Selection(index, scores, mask_size, fell_back)``: the best candidate (ties to the lowest
+        index), every candidate's score (C,), the number of Gaussians the score is restricted to
+        (|M(p)|, or every active one for an unmasked policy) and whether an empty RaEM mask made
+        the policy fall back to its unmasked score (``mask_size`` is then 0).
     """
-    _check_name(name)
+    policy = get_policy(name)
     if not isinstance(gaussians, Gaussians):
         raise TypeError(f"select: expected Gaussians, got {type(gaussians).__name__}")
     cams = fisher.as_stacked("select", candidates)
-    n_cand = cams.batch_shape[0]
 
-    mask = policy_mask(name, gaussians, path, config)
+    mask = policy_mask(policy, gaussians, path, config)
     fell_back = False
     if mask is None:
-        mask_size = gaussians.num_active()
+        mask_size = int(gaussians.num_active)
     else:
         mask_size = int(np.asarray(mask).sum())
         if mask_size == 0:
             mask, fell_back = None, True
-
-    if name == "random":
-        if key is None:
-            raise ValueError("select: the random policy needs a PRNG key")
-        scores = jax.random.uniform(key, (n_cand,), dtype=gaussians.dtype)
-    elif name in ("ray_entropy", "raem_ray_entropy"):
-        scores = ray_entropy_scores(gaussians, cams, mask=mask, scale=config.scale, chunk=config.chunk)
-    else:
-        if state is None or (state.h_train is None and state.cameras is None):
-            raise ValueError(f"select: policy {name!r} needs a TrainState with h_train or the captured cameras")
-        h_train = state.h_train
-        if h_train is None:
-            h_train = train_state(gaussians, state.cameras, depth_weight=config.depth_weight, chunk=config.chunk).h_train
-        scores = fisher.eig_scores(
-            gaussians,
-            cams,
-            h_train,
-            lam=config.lam,
-            mask=mask,
-            depth_weight=config.depth_weight,
-            scale=config.scale,
-            chunk=config.chunk,
-        )
+    scores = policy.score(gaussians, cams, state, key, mask, config)
     return Selection(int(jnp.argmax(scores)), scores, mask_size, fell_back)

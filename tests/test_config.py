@@ -59,7 +59,7 @@ def test_section_and_mapping():
         ("seed = 1.5\n", "seed: expected an integer"),
         ("seed = true\n", "seed: expected an integer"),
         ("seed = 1\n[risk]\neps = 'a'\n", "risk.eps: expected a number"),
-        ("seed = 1\n[risk]\neps = 1.5\n", r"risk: PolicyConfig: eps must lie in \(0, 1\)"),
+        ("seed = 1\n[risk]\neps = 1.5\n", r"risk: eps must be a finite number in \(0, 1\), got 1.5"),
         ("seed = 1\n[risk]\nfloor_height = 'low'\n", "risk.floor_height: 'low' matches none of float"),
         ("seed = 1\n[flags]\nverbose = 1\n", "unknown key 'flags'"),
         ("seed = 1\nverbose = 1\n", "verbose: expected true or false"),

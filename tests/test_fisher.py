@@ -1,6 +1,6 @@
 """Fisher diagonals and EIG against independent references (SPEC 8).
 
-The brute force is ``jax.jacrev`` of a dense float64 reference renderer written here (every pixel
+The brute force is ``jax.jacfwd`` of the dense float64 reference renderer of ``tests/helpers.py`` (every pixel
 against every Gaussian, depth-sorted, SPEC 4's constants), never of ``render`` (whose custom VJP
 shares the code under test).
 """
@@ -10,62 +10,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import dense_render, dense_weights, params_of
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.gaussians import Gaussians
 from raem_jax.render import pair_capacity, project, render
 
 
-# ---------------------------------------------------------------------------------- dense reference
-def _dense_weights(params, cam: Camera):
-    """Per-pixel compositing weights (H*W, N) and depths (N,) of a dense front-to-back composite."""
-    means, log_scales, logits = params["means"], params["log_scales"], params["logit_opacities"]
-    rot, trans = cam.w2c[:3, :3], cam.w2c[:3, 3]
-    pc = means @ rot.T + trans
-    z = pc[:, 2]
-    valid = (z > cam.near) & (z < cam.far)
-    zs = jnp.where(valid, z, 1.0)
-    u = cam.fx * pc[:, 0] / zs + cam.cx
-    v = cam.fy * pc[:, 1] / zs + cam.cy
-    r = 0.5 * (cam.fx + cam.fy) * jnp.exp(log_scales) / zs
-    o = jax.nn.sigmoid(logits)
-    order = jnp.argsort(jnp.where(valid, jax.lax.stop_gradient(z), jnp.inf), stable=True)
-    yy, xx = np.mgrid[0 : cam.height, 0 : cam.width]
-    px = jnp.asarray(xx.reshape(-1) + 0.5)
-    py = jnp.asarray(yy.reshape(-1) + 0.5)
-
-    def step(state, i):
-        trans_, alive = state
-        d2 = (px - u[i]) ** 2 + (py - v[i]) ** 2
-        alpha = jnp.minimum(0.99, o[i] * jnp.exp(-d2 / (2.0 * r[i] ** 2)))
-        hit = alive & valid[i] & (alpha >= 1.0 / 255.0)
-        t_next = trans_ * (1.0 - alpha)
-        stop = hit & (t_next < 1e-4)
-        comp = hit & ~stop
-        w = jnp.where(comp, alpha * trans_, 0.0)
-        return (jnp.where(comp, t_next, trans_), alive & ~stop), w
-
-    n_pix = px.shape[0]
-    _, w_sorted = jax.lax.scan(step, (jnp.ones(n_pix), jnp.ones(n_pix, bool)), order)
-    w = jnp.zeros((means.shape[0], n_pix)).at[order].set(w_sorted)
-    return w.T, z
-
-
-def _dense_render(params, cam: Camera):
-    w, z = _dense_weights(params, cam)
-    rgb = (w @ params["rgb"]).reshape(cam.height, cam.width, 3)
-    depth = (w @ z).reshape(cam.height, cam.width)
-    return rgb, depth
-
-
-def _params(g: Gaussians):
-    return {"means": g.means, "log_scales": g.log_scales, "logit_opacities": g.logit_opacities, "rgb": g.rgb}
-
-
+# ---------------------------------------------------------------------------------- references
 def _brute_diagonal(g: Gaussians, cam: Camera, depth_weight: float):
     """diag(J^T J) from dense forward-mode Jacobians of the reference color and depth images."""
-    params = _params(g)
-    jac_rgb, jac_d = jax.jacfwd(lambda p: _dense_render(p, cam))(params)
+    params = params_of(g)
+    jac_rgb, jac_d = jax.jacfwd(lambda p: dense_render(p, cam))(params)
     return {
         k: jnp.sum(jac_rgb[k] ** 2, axis=(0, 1, 2)) + depth_weight * jnp.sum(jac_d[k] ** 2, axis=(0, 1))
         for k in params
@@ -119,7 +75,7 @@ def test_view_fisher_diagonal_matches_dense_jacobian(width, height, depth_weight
     cam = _camera(width, height)
     # The dense reference is a different renderer: check it renders the same image first.
     out = render(g, cam)
-    ref_rgb, ref_depth = _dense_render(_params(g), cam)
+    ref_rgb, ref_depth = dense_render(params_of(g), cam)
     np.testing.assert_allclose(out.rgb, ref_rgb, atol=1e-10)
     np.testing.assert_allclose(out.depth, ref_depth, atol=1e-9)
 
@@ -159,7 +115,7 @@ def test_image_jacobian_matches_autodiff_of_the_projection():
     idx = np.arange(g.capacity)
     want = np.asarray(full[idx, :, idx, :]) * np.asarray(proj.valid)[:, None, None]
     got = np.zeros_like(want)
-    for t, row in enumerate(fisher._image_jacobian(cam, proj)):
+    for t, row in enumerate(fisher.moments.image_jacobian(cam, proj)):
         for j, x in row.items():
             got[:, t, j] = x
     assert np.asarray(proj.valid).sum() == 30
@@ -219,10 +175,10 @@ def test_strips_sum_to_the_whole_view(width, height):
     # an even-width view is computed as two concurrent strips; an odd one in one piece
     g = _scene(seed=3)
     cam = _camera(width=width, height=height)
-    assert (fisher._strips(fisher.canonical_camera(cam, g.dtype), 2) is None) == bool(width % 2)
+    assert (fisher.views.strips(fisher.canonical_camera(cam, g.dtype), 2) is None) == bool(width % 2)
     h = fisher.view_fisher_diagonal(g, cam, depth_weight=0.5)
     cap = pair_capacity(g, cam)
-    whole = fisher._view_hessian_jit(g, fisher.canonical_camera(cam, g.dtype), 0.5, cap, True)
+    whole = fisher._view_diagonal_jit(g, fisher.canonical_camera(cam, g.dtype), 0.5, cap, True)
     np.testing.assert_allclose(fisher.pack_parameters(h), whole, rtol=1e-11, atol=1e-14 * float(jnp.max(whole)))
 
 
@@ -300,7 +256,7 @@ def test_uncertainty_image_composites_per_gaussian_uncertainty():
     h_train = fisher.accumulate(g, [_shifted(0.3)], chunk=2)
     img = fisher.uncertainty_image(g, cam, h_train, lam=0.1)
     u = jnp.mean(1.0 / (fisher.pack_parameters(h_train) + 0.1), -1) * g.mask
-    w, _ = _dense_weights(_params(g), cam)
+    w, _ = dense_weights(params_of(g), cam)
     np.testing.assert_allclose(img, (w @ u).reshape(32, 32), rtol=1e-9, atol=1e-12)
     assert img.shape == (32, 32) and float(jnp.max(img)) > 0.0
 

@@ -36,15 +36,15 @@ def test_create_values_and_errors():
 def test_append_prune_compact_keep_order_and_buckets():
     a, b = scene(700, 1), scene(500, 2)
     ab = a.with_capacity(1024).append(b)
-    assert ab.capacity == 2048 and ab.num_active() == 1200
+    assert ab.capacity == 2048 and ab.num_active == 1200
     np.testing.assert_allclose(ab.means[:700], a.means)
     np.testing.assert_allclose(ab.means[700:1200], b.means)
     assert float(ab.logit_opacities[1500]) == INACTIVE_LOGIT
     keep = np.arange(2048) % 2 == 0
     pruned = ab.prune(keep)
-    assert pruned.num_active() == 600 and pruned.capacity == 2048
+    assert pruned.num_active == 600 and pruned.capacity == 2048
     compact = pruned.compact()
-    assert compact.capacity == 1024 and compact.num_active() == 600
+    assert compact.capacity == 1024 and compact.num_active == 600
     np.testing.assert_allclose(compact.means[:350], a.means[::2])
     small = scene(10).prune_transparent(0.5)
     np.testing.assert_array_equal(np.asarray(small.active_bool), np.asarray(scene(10).opacities >= 0.5))

@@ -6,22 +6,12 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
+from helpers import dense_entropy
 from raem_jax import fisher, policies
 from raem_jax.policies import POLICIES, PolicyConfig, Selection, TrainState
-
-from test_fisher import _dense_weights, _params, _scene, _shifted
+from test_fisher import _scene, _shifted
 
 CONFIG = PolicyConfig(chunk=2)
-
-
-def _dense_entropy(g, cam, keep):
-    """Per-pixel entropy of the kept Gaussians' normalized weights, from the dense reference weights."""
-    w, _ = _dense_weights(_params(g), cam)
-    w = np.asarray(w) * np.asarray(keep, float)[None]
-    s = w.sum(1, keepdims=True)
-    p = np.where(s > 0, w / np.where(s > 0, s, 1.0), 0.0)
-    h = -np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0), 1)
-    return h.reshape(cam.height, cam.width)
 
 
 @pytest.fixture(scope="module")
@@ -40,11 +30,11 @@ def test_ray_entropy_matches_dense_weights(setup):
     g, cands, _, _ = setup
     keep = np.asarray(g.means[:, 0] > 0.0) & np.asarray(g.active_bool)
     img = policies.ray_entropy_image(g, cands[1])
-    np.testing.assert_allclose(img, _dense_entropy(g, cands[1], g.active_bool), atol=1e-9)
+    np.testing.assert_allclose(img, dense_entropy(g, cands[1], g.active_bool), atol=1e-9)
     assert float(img.max()) > 0.5  # pixels with several contributions
     for mask, k in ((None, g.active_bool), (jnp.asarray(keep), keep)):
         got = policies.ray_entropy_scores(g, cands, mask=mask, chunk=2)
-        want = [_dense_entropy(g, c, k).sum() for c in cands]
+        want = [dense_entropy(g, c, k).sum() for c in cands]
         np.testing.assert_allclose(got, want, rtol=1e-9)
 
 

@@ -3,6 +3,8 @@
 import re
 from pathlib import Path
 
+import jax.numpy as jnp
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -13,5 +15,12 @@ def test_api_tour_runs(tmp_path, monkeypatch):
     namespace: dict = {}
     exec(compile(blocks[0], str(README), "exec"), namespace)
     assert (tmp_path / "map.ply").stat().st_size > 0
-    assert namespace["scores"].shape == (9,)
-    assert 0 <= namespace["pick"].index < 9
+    ns = namespace
+    assert ns["scores"].shape == (9,)
+    assert 0 <= ns["pick"].index < 9
+    # each step does its work: the rendered view sees the map, its gradients are not 0, the RaEM
+    # mask at the paper's defaults is not empty, and the policy used it (no fallback)
+    assert float(ns["out"].silhouette[ns["best"]].mean()) > 0.2
+    assert float(jnp.max(jnp.abs(ns["grads"].means))) > 0
+    assert int(ns["mask"].sum()) > 0 and float(jnp.max(ns["scores"])) > 0
+    assert not ns["pick"].fell_back and ns["pick"].mask_size == int(ns["mask"].sum())

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import dense_image, dense_numpy
 from raem_jax import Camera, Gaussians, look_at, stack_cameras
 from raem_jax.render import (
     ALPHA_MIN,
@@ -20,81 +21,7 @@ from raem_jax.render import (
 )
 
 
-# ------------------------------------------------------------------------------ references
-def dense_numpy(g: Gaussians, cam: Camera, subset=None) -> np.ndarray:
-    """Float64 dense composite (H, W, 5: rgb, depth, silhouette) with SPEC 4's constants.
-
-    ``subset`` (bool (N,)) composites only those Gaussians.
-    """
-    means = np.asarray(g.means, np.float64)
-    w2c = np.asarray(cam.w2c, np.float64)
-    fx, fy, cx, cy = (float(np.asarray(x)) for x in (cam.fx, cam.fy, cam.cx, cam.cy))
-    pc = means @ w2c[:3, :3].T + w2c[:3, 3]
-    z = pc[:, 2]
-    ok = (z > cam.near) & (z < cam.far) & (np.asarray(g.mask) > 0.5)
-    o = 1.0 / (1.0 + np.exp(-np.asarray(g.logit_opacities, np.float64)))
-    ok &= o > ALPHA_MIN
-    if subset is not None:
-        ok &= subset
-    order = np.argsort(np.where(ok, z, np.inf), kind="stable")
-    uu, vv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-    trans = np.ones_like(uu)
-    out = np.zeros(uu.shape + (5,))
-    alive = np.ones(uu.shape, bool)
-    f = 0.5 * (fx + fy)
-    rgb = np.asarray(g.rgb, np.float64)
-    sig = np.exp(np.asarray(g.log_scales, np.float64))
-    for i in order:
-        if not ok[i]:
-            continue
-        u, v, r = fx * pc[i, 0] / z[i] + cx, fy * pc[i, 1] / z[i] + cy, f * sig[i] / z[i]
-        a = np.minimum(0.99, o[i] * np.exp(-((uu - u) ** 2 + (vv - v) ** 2) / (2 * r * r)))
-        hit = alive & (a >= ALPHA_MIN)
-        t_next = trans * (1 - a)
-        stop = hit & (t_next < 1e-4)
-        comp = hit & ~stop
-        w = np.where(comp, a * trans, 0.0)
-        out += w[..., None] * np.concatenate([rgb[i], [z[i], 1.0]])
-        trans = np.where(comp, t_next, trans)
-        alive &= ~stop
-    return out
-
-
-def _visible_order(g: Gaussians, cam: Camera) -> list[int]:
-    z = np.asarray(g.means @ cam.rotation.T + cam.translation)[:, 2]
-    o = 1.0 / (1.0 + np.exp(-np.asarray(g.logit_opacities)))
-    ok = (z > cam.near) & (np.asarray(g.mask) > 0.5) & (o > ALPHA_MIN)
-    return [int(i) for i in np.argsort(np.where(ok, z, np.inf), kind="stable") if ok[i]]
-
-
-def dense_jax(g: Gaussians, cam: Camera, order: list[int]):
-    """The same dense composite in JAX (autodiff reference for the custom VJP), in a fixed order."""
-    pc = g.means @ cam.rotation.T + cam.translation
-    z = pc[:, 2]
-    uu, vv = jnp.meshgrid(jnp.arange(cam.width) + 0.5, jnp.arange(cam.height) + 0.5)
-    o = jax.nn.sigmoid(g.logit_opacities)
-    f = 0.5 * (cam.fx + cam.fy)
-    u = cam.fx * pc[:, 0] / z + cam.cx
-    v = cam.fy * pc[:, 1] / z + cam.cy
-    r = f * jnp.exp(g.log_scales) / z
-    feats = jnp.concatenate([g.rgb, z[:, None], jnp.ones_like(z)[:, None]], 1)
-
-    def step(state, i):
-        trans, alive, out = state
-        a = jnp.minimum(0.99, o[i] * jnp.exp(-((uu - u[i]) ** 2 + (vv - v[i]) ** 2) / (2 * r[i] ** 2)))
-        hit = alive & (a >= ALPHA_MIN)
-        t_next = trans * (1 - a)
-        stop = hit & (t_next < 1e-4)
-        comp = hit & ~stop
-        w = jnp.where(comp, a * trans, 0.0)
-        out = out + w[..., None] * feats[i]
-        return (jnp.where(comp, t_next, trans), alive & ~stop, out), None
-
-    init = (jnp.ones_like(uu), jnp.ones(uu.shape, bool), jnp.zeros(uu.shape + (5,)))
-    (_, _, out), _ = jax.lax.scan(step, init, jnp.asarray(order, jnp.int32))
-    return out
-
-
+# ------------------------------------------------------------------------------ scenes
 def random_scene(rng, n, *, sigma=(0.02, 0.2), depth=(1.5, 4.0), spread=1.0, dtype=jnp.float64):
     means = np.c_[rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n), rng.uniform(*depth, n)]
     return Gaussians(
@@ -377,10 +304,8 @@ def test_vjp_matches_autodiff_of_dense_reference():
     ws = jnp.asarray(rng.normal(size=(32, 32)))
     got = jax.grad(lambda g: _loss(render(g, cam), wr, wd, ws))(g)
 
-    order = _visible_order(g, cam)
-
     def dense_loss(g):
-        out = dense_jax(g, cam, order)
+        out = dense_image(g, cam)
         return _loss(RenderOutput(out[..., :3], out[..., 3], out[..., 4], jnp.int32(0)), wr, wd, ws)
 
     ref = jax.jit(jax.grad(dense_loss))(g)

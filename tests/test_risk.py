@@ -345,9 +345,9 @@ def test_path_risk_memory_is_bounded():
     """K = 1e3 by N = 1e6 compiles to a program whose buffers are far below one K x N array."""
     k, n = 1000, 1_000_000
     f32 = jnp.float32
-    plan = risk._plan(k, n, "pruned", None, 24)
+    plan = risk.search.plan(k, n, "pruned", None, 24)
     spec = jax.ShapeDtypeStruct
-    lowered = risk._path_risk_jit.lower(
+    lowered = risk.search.path_risk_jit.lower(
         spec((k, 3), f32), spec((n, 3), f32), (spec((n,), f32),), spec((n,), jnp.bool_), spec((), f32),
         spec((), f32), spec((n,), jnp.int32),
         aniso=False, method="pruned", block=plan[1], cand=plan[2], k_chunk=plan[3], n_chunk=0, samples=0,

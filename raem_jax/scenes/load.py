@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .._checks import MissingFileError
 from . import geometry
 from .procedural import baked_shading
 from .scene import Scene
@@ -35,10 +36,6 @@ __all__ = ["load_scene", "load_path", "up_rotation", "estimate_floor_height", "M
 logger = logging.getLogger("raem_jax.scenes")
 
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl")
-
-
-class MissingFileError(FileNotFoundError, ValueError):
-    """A scene, path or frame file that does not exist (both a ``FileNotFoundError`` and a ``ValueError``)."""
 
 
 class SceneFileError(ValueError):

@@ -1,0 +1,82 @@
+"""The few helpers every stage shares: tracer tests, float leaves, power-of-two buckets, argument
+checks and the package's error types. Imports nothing from the package, so every module may use it.
+
+Errors a user meets are one line naming the entry point and the argument; the types here are the
+ones shared across modules (a missing file is :class:`MissingFileError` whether it is a mesh, a
+path, a frame or a PLY).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "MissingFileError",
+    "check_number",
+    "check_positive_int",
+    "float_leaf",
+    "is_traced",
+    "pow2_ceil",
+    "pow2_floor",
+]
+
+
+class MissingFileError(FileNotFoundError, ValueError):
+    """A scene, path, frame or PLY file that does not exist (both a ``FileNotFoundError`` and a ``ValueError``)."""
+
+
+def is_traced(*trees) -> bool:
+    """Whether any leaf of ``trees`` is a JAX tracer (we are inside a caller's ``jit``/``vmap``/``grad``)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
+def float_leaf(x):
+    """``x`` as a JAX array of a floating dtype (integers and bools become the default float)."""
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def pow2_ceil(n: int) -> int:
+    """The smallest power of two >= max(n, 1)."""
+    return 1 << (max(int(n), 1) - 1).bit_length()
+
+
+def pow2_floor(n: int) -> int:
+    """The largest power of two <= max(n, 1)."""
+    return 1 << (max(int(n), 1).bit_length() - 1)
+
+
+def check_positive_int(fn: str, name: str, value, *, minimum: int = 1, allow_none: bool = False) -> int | None:
+    """``value`` as an int >= ``minimum`` (a bool is not an int here), or a ``ValueError`` naming it."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{fn}: {name} must be {what}{' or None' if allow_none else ''}, got {value!r}")
+    return int(value)
+
+
+def check_number(fn: str, name: str, value, *, lo=None, hi=None, lo_open=False, hi_open=False) -> float:
+    """``value`` as a finite float in the given range, or a ``ValueError`` naming it (never a TypeError)."""
+    ok = not isinstance(value, (bool, np.bool_, str, bytes)) and np.ndim(value) == 0
+    try:
+        v = float(value) if ok else math.nan
+    except (TypeError, ValueError):
+        v = math.nan
+    if math.isfinite(v):
+        ok = (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or (v < hi if hi_open else v <= hi))
+    else:
+        ok = False
+    if not ok:
+        if lo is not None and hi is not None:
+            rng = f" in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        elif lo is not None:
+            rng = f" {'>' if lo_open else '>='} {lo:g}"
+        else:
+            rng = ""
+        raise ValueError(f"{fn}: {name} must be a finite number{rng}, got {value!r}")
+    return v

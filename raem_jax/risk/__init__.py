@@ -1,0 +1,327 @@
+"""Risk of collision (SPEC 6) and risk-aware environment masking (SPEC 7).
+
+For a waypoint p and a Gaussian x_i ~ N(mu_i, Sigma_i) the signed distance
+``d(p, x_i) = <x_i - p, u>``, ``u = (mu_i - p) / ||mu_i - p||``, is normal with mean ``||mu_i - p||``
+and variance ``u^T Sigma_i u`` (``sigma_i^2`` for isotropic Gaussians; Lemma 1 and its anisotropic
+form). Its lower-tail AV@R at confidence level eps is ``mu - kappa_eps sigma`` with
+``kappa_eps = phi(z) / eps``, ``z = Phi^{-1}(eps) = sqrt(2) erfinv(2 eps - 1)``; this equals the
+paper's ``1 / (sqrt(2 pi) eps exp(iota^2))``. kappa is computed from ``ndtri`` in log space, which
+stays accurate in float32 over the whole of (0, 1) (the erfinv form loses digits near eps = 1).
+
+Choices the SPEC leaves open, made here:
+
+* **Coincident points.** The direction u is undefined when mu_i = p *exactly* (after rounding:
+  all three coordinate differences are zero). Isotropic: sigma_i. Anisotropic: the square root of
+  the largest eigenvalue of Sigma_i (closed form, exact for diagonal matrices). The direction is
+  computed from the difference scaled by its largest component, so it never under- or overflows.
+* **Ties** in the minimum go to the lowest index, bit for bit: the pruned search and the brute
+  force evaluate every pair with the same floating-point operations and agree exactly.
+* **Robot radius** r is subtracted from the minimum: ``alpha_k = min_i AV@R_i - r`` (the same as
+  subtracting r from every distance, without changing which Gaussian is the closest).
+* **Minimum opacity**: a Gaussian counts as an obstacle when ``opacity >= min_opacity``.
+* **Floor**: Gaussians with center ``z <= floor_height + margin`` are not obstacles;
+  ``floor_height=None`` turns the rule off (aerial paths).
+* **Segment samples** (S per segment): S evenly spaced points ``t = j / (S + 1)`` inside each
+  segment ``p_k -> p_{k+1}``; each sample is attributed to the nearer end point (a midpoint to
+  both), so ``alpha_k`` covers the half-segments on either side of waypoint k.
+* **Infinite distances**: ``mu = +inf`` (no obstacle) is accepted by the elementwise functions and
+  propagates (AV@R +inf, level-set risk 0, masking radius 0); NaN and -inf are errors.
+* **Level-set cutoff** d_s defaults to 0.5 m (the paper gives none).
+
+The package: :mod:`.validate` (the eager argument checks, shared with :mod:`raem_jax.metrics`),
+:mod:`.stats` (signed-distance statistics per pair), :mod:`.search` (the exact pruned search for
+the minimum over Gaussians and its brute-force twin), and this module's public functions.
+
+**Gaussians in, covariances kept.** :func:`path_risk`, :func:`environment_mask` and
+:func:`raem_jax.metrics.closest_distance` take a :class:`~raem_jax.gaussians.Gaussians` in place
+of ``(means, sigmas_or_covariances)``: an anisotropic map (an imported INRIA PLY) then uses its
+full covariances, an isotropic one its sigmas, so the covariances cannot be dropped by accident.
+Bare arrays are still accepted.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.special import ndtri
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from .._checks import check_positive_int, pow2_ceil, pow2_floor
+from ..gaussians import Gaussians
+from . import search, stats, validate
+from .search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
+from .stats import distance_stats, gaussian_params, kappa_of
+from .validate import (
+    as_dtype,
+    check_eps,
+    check_finite,
+    check_mask,
+    check_no_nan,
+    check_points,
+    check_scalar,
+    check_sigma,
+    check_values,
+    float_dtype,
+    opacity_filter,
+    real_array,
+)
+
+__all__ = [
+    "avar",
+    "distance_stats",
+    "environment_mask",
+    "expected_distance",
+    "kappa",
+    "levelset_risk",
+    "map_spread",
+    "masking_radius",
+    "obstacle_mask",
+    "path_risk",
+    "search",
+    "stats",
+    "validate",
+    "value_at_risk",
+]
+
+
+# --------------------------------------------------------------------------- elementwise risk
+
+
+def kappa(eps: ArrayLike = 0.1) -> Float[Array, "..."]:
+    """AV@R multiplier kappa_eps = 1 / (sqrt(2 pi) eps exp(iota^2)), iota = erfinv(2 eps - 1)."""
+    e = check_eps("kappa", eps)
+    return kappa_of(as_dtype(e, float_dtype(e)))
+
+
+def _mu_sigma_eps(fn, mu, sigma, eps, *extra):
+    dt = float_dtype(mu, sigma, eps, *extra)
+    mu = check_no_nan(fn, "mu", mu)
+    sigma = check_sigma(fn, "sigma", sigma)
+    e = check_eps(fn, eps)
+    return as_dtype(mu, dt), as_dtype(sigma, dt), as_dtype(e, dt), dt
+
+
+def value_at_risk(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1) -> Float[Array, "..."]:
+    """Lower-tail VaR_eps(d) = mu + sqrt(2) sigma erfinv(2 eps - 1) of d ~ N(mu, sigma^2)."""
+    mu, sigma, e, _ = _mu_sigma_eps("value_at_risk", mu, sigma, eps)
+    return mu + sigma * ndtri(e)
+
+
+def avar(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1) -> Float[Array, "..."]:
+    """AV@R_eps(d) = E[d | d < VaR_eps(d)] = mu - kappa_eps sigma of d ~ N(mu, sigma^2)."""
+    mu, sigma, e, _ = _mu_sigma_eps("avar", mu, sigma, eps)
+    return mu - kappa_of(e) * sigma
+
+
+def levelset_risk(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1, d_s: ArrayLike = 0.5) -> Float[Array, "..."]:
+    """Level-set risk A: 0 if a >= d_s, d_s / a - 1 if 0 < a < d_s, +inf if a <= 0 (a = AV@R)."""
+    fn = "levelset_risk"
+    ds = check_values(fn, "d_s", real_array(fn, "d_s", d_s), lambda xp, a: ~(xp.isfinite(a) & (a > 0)), "must be positive and finite")
+    mu, sigma, e, dt = _mu_sigma_eps(fn, mu, sigma, eps, d_s)
+    a = mu - kappa_of(e) * sigma
+    ds = as_dtype(ds, dt)
+    safe = jnp.where(a > 0, a, jnp.ones_like(a))
+    return jnp.where(a >= ds, jnp.zeros_like(a), jnp.where(a > 0, ds / safe - 1, jnp.full_like(a, jnp.inf)))
+
+
+def expected_distance(mu: ArrayLike) -> Float[Array, "..."]:
+    """Expected-value risk E[d] = ||mu_i - p|| (the E[d] ablation; the mean of the distance).
+
+    The per-waypoint E[d] risk is ``path_risk(waypoints, means, jnp.zeros(n))``: AV@R with
+    sigma = 0 is the mean.
+    """
+    mu = check_no_nan("expected_distance", "mu", mu)
+    return as_dtype(mu, float_dtype(mu))
+
+
+
+
+
+# --------------------------------------------------------------------------- path risk
+
+
+def map_spread(gaussians: Gaussians) -> Float[Array, " n"] | Float[Array, "n 3 3"]:
+    """What the risk reads of a map's spread: its covariances when anisotropic, else its sigmas."""
+    return gaussians.covariances() if gaussians.is_anisotropic else gaussians.sigmas
+
+
+def _map_args(fn: str, gaussians_or_means, sigmas_or_covariances, eps, opacities):
+    """``(means, spread, eps, opacities)`` from a Gaussians (third positional = eps) or bare arrays."""
+    if isinstance(gaussians_or_means, Gaussians):
+        g = gaussians_or_means
+        if sigmas_or_covariances is not None:
+            if np.ndim(sigmas_or_covariances) != 0:
+                raise ValueError(f"{fn}: given a Gaussians, pass no sigmas_or_covariances (they come from the map)")
+            eps = sigmas_or_covariances  # path_risk(path, g, eps)
+        return g.means, map_spread(g), eps, (g.opacities if opacities is None else opacities)
+    if sigmas_or_covariances is None:
+        raise ValueError(f"{fn}: pass a Gaussians, or means with their sigmas_or_covariances")
+    return gaussians_or_means, sigmas_or_covariances, eps, opacities
+
+
+def path_risk(
+    waypoints: Float[ArrayLike, "k 3"],
+    means: Gaussians | Float[ArrayLike, "n 3"],
+    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"] | None = None,
+    eps: ArrayLike = 0.1,
+    *,
+    obstacle_mask: Bool[ArrayLike, " n"] | None = None,
+    robot_radius: ArrayLike = 0.0,
+    opacities: Float[ArrayLike, " n"] | None = None,
+    min_opacity: ArrayLike = 0.0,
+    segment_samples: int = 0,
+    method: Literal["auto", "pruned", "brute"] = "auto",
+    block_size: int | None = None,
+    candidate_blocks: int = 24,
+) -> tuple[Float[Array, " k"], Int[Array, " k"]]:
+    """Risk alpha_k = min_i AV@R_eps(d(p_k, x_i)) per waypoint and the index of that Gaussian.
+
+    Ties go to the lowest index; with no obstacle Gaussian left alpha_k = +inf and the index is -1.
+    Inputs are validated eagerly (a one-line ``ValueError`` naming the argument).
+
+    Arguments:
+        waypoints: the path, (K, 3) meters.
+        means: a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic, its
+            sigmas otherwise, its opacities for ``min_opacity``), or the centers (N, 3).
+        sigmas_or_covariances: with bare means, the sigmas (N,) or covariances (N, 3, 3); with a
+            Gaussians, omit it (a scalar here is read as ``eps``: ``path_risk(path, g, 0.1)``).
+        eps: AV@R confidence level in (0, 1).
+        obstacle_mask: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`).
+        robot_radius: subtracted from alpha (>= 0).
+        opacities: (N,) for ``min_opacity`` (taken from a Gaussians when omitted).
+        min_opacity: Gaussians below this opacity are not obstacles (0: off).
+        segment_samples: points added inside each segment (module docstring).
+        method: "pruned" (exact block search), "brute" (chunked double loop) or "auto" (brute
+            force up to 2^20 pairs); the result is the same.
+        block_size: block size of the pruned search (speed only).
+        candidate_blocks: blocks evaluated per round of the pruned search (speed only).
+
+    Returns:
+        ``(alpha, index)``: alpha_k (K,) in the dtype of the inputs and the index (K,) int32 of
+        the AV@R-closest Gaussian (-1 where there is none).
+    """
+    fn = "path_risk"
+    means, sigmas_or_covariances, eps, opacities = _map_args(fn, means, sigmas_or_covariances, eps, opacities)
+    if method not in ("auto", "pruned", "brute"):
+        raise ValueError(f"{fn}: method must be 'auto', 'pruned' or 'brute', got {method!r}")
+    check_positive_int(fn, "segment_samples", segment_samples, minimum=0)
+    check_positive_int(fn, "candidate_blocks", candidate_blocks)
+    check_positive_int(fn, "block_size", block_size, allow_none=True)
+    p = check_points(fn, "waypoints", waypoints)
+    m = check_points(fn, "means", means)
+    dt = float_dtype(p, m, sigmas_or_covariances)
+    n = m.shape[0]
+    aniso, params = gaussian_params(fn, "sigmas_or_covariances", sigmas_or_covariances, dt, n)
+    e = check_scalar(fn, "eps", check_eps(fn, eps))
+    valid = check_mask(fn, "obstacle_mask", obstacle_mask, n)
+    r = check_values(fn, "robot_radius", check_scalar(fn, "robot_radius", real_array(fn, "robot_radius", robot_radius)), lambda xp, a: ~(xp.isfinite(a) & (a >= 0)), "must be non-negative and finite")
+    valid = opacity_filter(fn, valid, opacities, min_opacity, n, dt)
+    k = p.shape[0]
+    if k == 0:
+        return jnp.zeros((0,), dt), jnp.zeros((0,), jnp.int32)
+    if n == 0:
+        return jnp.full((k,), jnp.inf, dt), jnp.full((k,), -1, jnp.int32)
+    q = k + (k - 1) * int(segment_samples)
+    method, block, cand, k_chunk, n_chunk = plan(q, n, method, block_size, int(candidate_blocks))
+    p, m = as_dtype(p, dt), as_dtype(m, dt)
+    order = spatial_order(m, valid) if method == "pruned" else jnp.zeros((0,), jnp.int32)
+    return path_risk_jit(
+        p, m, params, valid, as_dtype(e, dt), as_dtype(r, dt), order,
+        aniso=aniso, method=method, block=block, cand=cand, k_chunk=k_chunk, n_chunk=n_chunk,
+        samples=int(segment_samples),
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- masks
+
+
+def obstacle_mask(
+    gaussians_or_means: Gaussians | Float[ArrayLike, "n 3"],
+    floor_height: ArrayLike | None,
+    *,
+    margin: ArrayLike = 0.05,
+    min_opacity: ArrayLike = 0.0,
+) -> Bool[Array, " n"]:
+    """Obstacle Gaussians: active, center z > floor_height + margin, opacity >= min_opacity.
+
+    ``floor_height=None`` turns the floor rule off. Given bare means (no opacities, all active),
+    ``min_opacity`` must be 0.
+    """
+    fn = "obstacle_mask"
+    if isinstance(gaussians_or_means, Gaussians):
+        g = gaussians_or_means
+        m = check_points(fn, "gaussians.means", g.means)
+        keep = g.active_bool
+        keep = opacity_filter(fn, keep, g.opacities, min_opacity, m.shape[0], g.dtype)
+    else:
+        m = check_points(fn, "means", gaussians_or_means)
+        keep = opacity_filter(fn, jnp.ones((m.shape[0],), bool), None, min_opacity, m.shape[0], None)
+    if floor_height is None:
+        return keep
+    dt = float_dtype(m)
+    fh = check_finite(fn, "floor_height", check_scalar(fn, "floor_height", real_array(fn, "floor_height", floor_height)))
+    mg = check_finite(fn, "margin", check_scalar(fn, "margin", real_array(fn, "margin", margin)))
+    mg = check_values(fn, "margin", mg, lambda xp, a: a < 0, "must be non-negative")
+    return keep & (as_dtype(m, dt)[:, 2] > as_dtype(fh, dt) + as_dtype(mg, dt))
+
+
+def masking_radius(alpha: Float[ArrayLike, " k"], beta1: ArrayLike = 0.2, beta2: ArrayLike = 1.0) -> Float[Array, " k"]:
+    """RaEM masking radius r_mask(k) = beta_1 exp(-beta_2 alpha_k); alpha_k = +inf gives 0.
+
+    beta_1 > 0 and beta_2 >= 0 (beta_2 = 0 is the uniform radius beta_1).
+    """
+    fn = "masking_radius"
+    dt = float_dtype(alpha, beta1, beta2)
+    a = check_no_nan(fn, "alpha", alpha)
+    b1 = check_values(fn, "beta1", real_array(fn, "beta1", beta1), lambda xp, x: ~(xp.isfinite(x) & (x > 0)), "must be positive and finite")
+    b2 = check_values(fn, "beta2", real_array(fn, "beta2", beta2), lambda xp, x: ~(xp.isfinite(x) & (x >= 0)), "must be non-negative and finite")
+    a, b1, b2 = as_dtype(a, dt), as_dtype(b1, dt), as_dtype(b2, dt)
+    expo = jnp.where(b2 == 0, jnp.zeros_like(a * b2), -b2 * a)
+    return b1 * jnp.exp(expo)
+
+
+def environment_mask(
+    waypoints: Float[ArrayLike, "k 3"],
+    means: Gaussians | Float[ArrayLike, "n 3"],
+    radii: Float[ArrayLike, " k"] | float,
+    *,
+    obstacle_mask: Bool[ArrayLike, " n"] | None = None,
+) -> Bool[Array, " n"]:
+    """Masked environment M(p) = {i : ||mu_i - p_k|| <= r_k for some k}, obstacle Gaussians only.
+
+    ``means`` is a :class:`~raem_jax.gaussians.Gaussians` or the centers (N, 3). ``radii`` is per
+    waypoint (K,) or a scalar (the uniform-radius variant); +inf is allowed. Chunked over
+    Gaussians (about 2^20 pairs per step).
+    """
+    fn = "environment_mask"
+    if isinstance(means, Gaussians):
+        means = means.means
+    p = check_points(fn, "waypoints", waypoints)
+    m = check_points(fn, "means", means)
+    dt = float_dtype(p, m, radii)
+    k, n = p.shape[0], m.shape[0]
+    r = real_array(fn, "radii", radii)
+    if r.ndim != 0 and r.shape != (k,):
+        raise ValueError(f"{fn}: radii must be a scalar or have shape ({k},) (one per waypoint), got {tuple(r.shape)}")
+    r = check_values(fn, "radii", r, lambda xp, a: xp.isnan(a) | (a < 0), "must be non-negative (no NaN)")
+    valid = check_mask(fn, "obstacle_mask", obstacle_mask, n)
+    if k == 0 or n == 0:
+        return jnp.zeros((n,), bool)
+    r = jnp.broadcast_to(as_dtype(r, dt), (k,))
+    n_chunk = max(1, min(pow2_ceil(n), pow2_floor(_PAIR_BUDGET // k)))
+    return _environment_mask_jit(as_dtype(p, dt), as_dtype(m, dt), r, valid, n_chunk=n_chunk)
+
+
+@partial(jax.jit, static_argnames=("n_chunk",))
+def _environment_mask_jit(p, m, r, valid, *, n_chunk):
+    def per_chunk(mc):
+        dx, dy, dz = mc[:, None, 0] - p[None, :, 0], mc[:, None, 1] - p[None, :, 1], mc[:, None, 2] - p[None, :, 2]
+        return jnp.any(jnp.sqrt(dx * dx + dy * dy + dz * dz) <= r[None], axis=1)
+
+    inside = lax.map(per_chunk, row_chunks(m, n_chunk)).reshape(-1)[: m.shape[0]]
+    return inside & valid

@@ -1,0 +1,60 @@
+"""Each backend-specific fast path of ``raem_jax._backend`` agrees with the plain version beside it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from raem_jax import _backend, fisher, risk
+from raem_jax.camera import look_at
+
+
+def test_sort_keys_equals_the_plain_sort():
+    keys = jnp.asarray(np.random.default_rng(0).integers(0, 2**32 - 1, 5000, dtype=np.uint32))
+    np.testing.assert_array_equal(jax.jit(_backend.sort_keys)(keys), _backend.sort_keys_plain(keys))
+
+
+def test_spatial_argsort_equals_the_plain_argsort():
+    codes = jnp.asarray(np.random.default_rng(1).permutation(3000).astype(np.uint32))  # distinct: one order
+    np.testing.assert_array_equal(_backend.spatial_argsort(codes), _backend.spatial_argsort_plain(codes))
+    np.testing.assert_array_equal(jax.jit(_backend.spatial_argsort)(codes), _backend.spatial_argsort_plain(codes))
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_run_chunks_equals_one_after_the_other(workers):
+    call = lambda k: jnp.arange(4.0) * k  # noqa: E731
+    got = _backend.run_chunks(call, 5, workers)
+    for k, x in enumerate(got):
+        np.testing.assert_array_equal(x, call(k))
+
+
+def test_rounding_pins_agree_with_the_plain_zero():
+    rng = np.random.default_rng(2)
+    wp = rng.uniform(-1, 1, (7, 3))
+    means, sigmas = rng.uniform(-2, 2, (300, 3)), rng.uniform(0.01, 0.2, 300)
+    p = jnp.asarray(wp)
+    assert float(_backend.rounding_zero(p)) == 0.0 and float(_backend.rounding_zero(p, pin=False)) == 0.0
+    pinned = risk.path_risk(wp, means, sigmas, method="brute")
+    old = _backend.PIN_ROUNDING
+    try:
+        _backend.PIN_ROUNDING = False
+        jax.clear_caches()
+        plain = risk.path_risk(wp, means, sigmas, method="brute")
+    finally:
+        _backend.PIN_ROUNDING = old
+        jax.clear_caches()
+    np.testing.assert_allclose(pinned[0], plain[0], rtol=1e-12)
+    np.testing.assert_array_equal(pinned[1], plain[1])
+
+
+def test_fisher_strips_equal_the_whole_view():
+    # the strips path (two concurrent strips) against the plain whole-view diagonal
+    rng = np.random.default_rng(3)
+    from raem_jax import Gaussians
+
+    g = Gaussians.create(np.c_[rng.uniform(-1, 1, (40, 2)), rng.uniform(2.5, 3.5, 40)], 0.1, 0.6, rng.uniform(size=(40, 3)))
+    cam = fisher.canonical_camera(look_at([0, 0, 0], [0, 0, 1], [0, -1, 0], width=32, height=32), g.dtype)
+    assert fisher.views.strips(cam, 2) is not None
+    split = fisher.view_fisher_diagonal(g, cam)
+    whole = fisher._view_diagonal_jit(g, cam, 0.0, fisher.resolve_pair_capacity("t", g, cam, None), False)
+    np.testing.assert_allclose(fisher.pack_parameters(split), whole, rtol=1e-10, atol=1e-12 * float(jnp.max(whole)))
