@@ -1,12 +1,18 @@
 """raem_jax: risk-aware active view acquisition (RaEM + FisherRF) on Gaussian splatting maps.
 
-Data flows one way: scenes -> ground truth -> mapping -> risk / Fisher -> policies -> experiment
--> report. The stage modules are importable as ``raem_jax.<module>``; the names most used are
-re-exported here. ``raem_jax.render`` is the function; its module is ``raem_jax.render`` in
-``sys.modules`` (``from raem_jax.render import bin_tiles`` works as usual).
+Modules, in the one-way order in which they import each other (each only imports modules before
+it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
+types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``config``, ``scenes``,
+``ply``, ``render``, ``metrics``, ``groundtruth``, ``frames``, ``fisher``, ``mapping``,
+``policies``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher -> policies.
+
+The stage modules are importable as ``raem_jax.<module>``; the names most used are re-exported
+here. ``raem_jax.render`` is the function; its package is ``raem_jax.render`` in ``sys.modules``
+(``from raem_jax.render import bin_tiles`` works as usual).
 """
 
 from . import camera, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, risk, scenes
+from ._checks import MissingFileError
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
 from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
 from .frames import Frame, read_frames, write_frames
@@ -14,7 +20,7 @@ from .gaussians import MIN_CAPACITY, Gaussians, bucket_capacity
 from .groundtruth import RGBDRenderer, free_space, sample_candidate_cameras, surface_distance
 from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
-from .policies import POLICIES, PolicyConfig, Selection, TrainState, select, train_state
+from .policies import POLICIES, Policy, PolicyConfig, Selection, TrainState, register_policy, select, train_state
 from .render import RenderOutput, pair_capacity, render, render_features
 from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
 from .scenes import Scene, load_scene
@@ -75,9 +81,13 @@ __all__ = [
     "eig_scores",
     "uncertainty_image",
     "POLICIES",
+    "Policy",
     "PolicyConfig",
     "Selection",
     "TrainState",
+    "register_policy",
     "select",
     "train_state",
+    # errors
+    "MissingFileError",
 ]

@@ -385,6 +385,21 @@ def sample_candidate_cameras(
        steeper than 72 degrees from horizontal; image up as close to +z as possible
        (:func:`raem_jax.look_at`). A position without such a target is dropped.
 
+    Arguments:
+        scene: the scene (mesh, floor height, path).
+        n: how many cameras.
+        around: ``"path"`` (within ``radius`` of the path) or a 3D point (e.g. the explored map's center).
+        radius: horizontal distance (m) from the anchor.
+        heights: camera heights above the floor (m), ``(low, high)``.
+        clearance: free-space distance (m) to every surface.
+        seed: an int, a NumPy Generator or a JAX key.
+        width, height, fov_deg, near, far: the cameras' intrinsics and clip range (:func:`raem_jax.look_at`).
+        n_targets: surface samples nearest to the anchor that a camera may look at.
+        max_rounds: proposal rounds before giving up.
+
+    Returns:
+        A stacked :class:`~raem_jax.camera.Camera` of batch shape ``(n,)``.
+
     Raises ``ValueError`` for bad arguments and when ``max_rounds`` proposal rounds do not give ``n``.
     """
     if not (isinstance(n, (int, np.integer)) and n >= 1):

@@ -161,10 +161,21 @@ def load_scene(
 ) -> Scene:
     """A :class:`Scene` from a user mesh file (meters after ``scale``, z up after ``up``).
 
-    ``floor_height`` is in world meters (after the transform); without it the floor is estimated.
-    Without ``path_file`` the scene has an empty path (shape (0, 3)). Raises
-    :class:`MissingFileError` for a missing file and :class:`SceneFileError` (a ``ValueError``)
-    for a corrupt mesh, a bad path file, or a waypoint under the floor or inside geometry.
+    Arguments:
+        path: the mesh file (``.obj``, ``.glb``/``.gltf``, ``.ply``, ``.stl``).
+        scale: factor from the file's units to meters.
+        up: the file's up axis (``"z"``, ``"y"``, ``"-y"``, ...), rotated to +z.
+        path_file: the robot's waypoints (CSV or JSON), in the same frame and units as the mesh.
+        floor_height: in world meters (after the transform); ``None``: estimated from the lowest
+            large horizontal surface.
+        name: the scene's name (default: the file's stem).
+
+    Returns:
+        A :class:`Scene` (mesh in meters, z up; without ``path_file`` an empty path, shape (0, 3)).
+
+    Raises :class:`MissingFileError` for a missing file and :class:`SceneFileError` (a
+    ``ValueError``) for a corrupt mesh, a bad path file, or a waypoint under the floor or inside
+    geometry.
     """
     p = Path(path)
     if not p.is_file():
