@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .gaussians import Gaussians
-from .risk import map_spread, path_risk
+from .risk import map_arrays, path_risk
 from .risk.stats import stats_at_index
 from .risk.validate import as_dtype, check_no_nan, check_sigma, float_dtype
 
@@ -52,12 +52,7 @@ def closest_distance(
     mu_k = ||mu_i* - p_k||; sigma_k its directional standard deviation. A waypoint with no
     obstacle Gaussian gets (+inf, 0).
     """
-    if isinstance(means, Gaussians):
-        if sigmas_or_covariances is not None and np.ndim(sigmas_or_covariances) == 0:
-            eps, sigmas_or_covariances = sigmas_or_covariances, None
-        if sigmas_or_covariances is not None:
-            raise ValueError("closest_distance: given a Gaussians, pass no sigmas_or_covariances (they come from the map)")
-        means, sigmas_or_covariances = means.means, map_spread(means)
+    means, sigmas_or_covariances, eps, _ = map_arrays("closest_distance", means, sigmas_or_covariances, eps, None)
     _, index = path_risk(waypoints, means, sigmas_or_covariances, eps, obstacle_mask=obstacle_mask, method=method)
     return stats_at_index(np.asarray(waypoints) if isinstance(waypoints, (list, tuple)) else waypoints, means, sigmas_or_covariances, index)
 

@@ -241,19 +241,23 @@ def _avar_radii(gaussians, path, obstacles, config, *, expected: bool = False):
     return risk.masking_radius(alpha, config.beta1, config.beta2)
 
 
+class _RaEMMask(Policy):
+    """The RaEM mask: M(p) with the radius ``beta1 exp(-beta2 alpha_k)``, alpha_k the AV@R risk."""
+
+    def radii(self, gaussians, path, obstacles, config):
+        return _avar_radii(gaussians, path, obstacles, config)
+
+
 class FisherRF(_EIG):
     """EIG over all Gaussians."""
 
     name = "fisherrf"
 
 
-class RaEMFisherRF(_EIG):
+class RaEMFisherRF(_RaEMMask, _EIG):
     """EIG over M(p), radius ``beta1 exp(-beta2 alpha_k)``."""
 
     name = "raem_fisherrf"
-
-    def radii(self, gaussians, path, obstacles, config):
-        return _avar_radii(gaussians, path, obstacles, config)
 
 
 class UniformRadius(_EIG):
@@ -280,13 +284,10 @@ class RayEntropy(_RayEntropy):
     name = "ray_entropy"
 
 
-class RaEMRayEntropy(_RayEntropy):
+class RaEMRayEntropy(_RaEMMask, _RayEntropy):
     """Ray entropy of the masked Gaussians' weights, renormalized among them."""
 
     name = "raem_ray_entropy"
-
-    def radii(self, gaussians, path, obstacles, config):
-        return _avar_radii(gaussians, path, obstacles, config)
 
 
 class Random(Policy):

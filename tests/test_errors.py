@@ -115,3 +115,11 @@ def test_load_config_of_a_file_name_that_is_not_toml(tmp_path, monkeypatch):
 def test_num_active_is_a_property_that_may_still_be_called():
     g = rj.Gaussians.create(np.zeros((3, 3)), 0.1, capacity=8)
     assert g.num_active == 3 and g.num_active() == 3 and g.capacity == 8
+
+
+def test_under_filter_jit_python_numbers_are_checked_eagerly():
+    import equinox as eqx
+
+    with pytest.raises(ValueError, match="eps") as e:
+        eqx.filter_jit(lambda eps: risk.avar(1.0, 0.1, eps))(1.5)
+    _one_line(e)

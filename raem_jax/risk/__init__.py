@@ -78,6 +78,7 @@ __all__ = [
     "expected_distance",
     "kappa",
     "levelset_risk",
+    "map_arrays",
     "map_spread",
     "masking_radius",
     "obstacle_mask",
@@ -150,8 +151,13 @@ def map_spread(gaussians: Gaussians) -> Float[Array, " n"] | Float[Array, "n 3 3
     return gaussians.covariances() if gaussians.is_anisotropic else gaussians.sigmas
 
 
-def _map_args(fn: str, gaussians_or_means, sigmas_or_covariances, eps, opacities):
-    """``(means, spread, eps, opacities)`` from a Gaussians (third positional = eps) or bare arrays."""
+def map_arrays(fn: str, gaussians_or_means, sigmas_or_covariances, eps, opacities):
+    """``(means, spread, eps, opacities)`` from a Gaussians (third positional = eps) or bare arrays.
+
+    The one rule of every entry point that takes a map (:func:`path_risk`,
+    :func:`raem_jax.metrics.closest_distance`): a Gaussians brings its own spread (covariances
+    when anisotropic) and opacities; bare means need their ``sigmas_or_covariances``.
+    """
     if isinstance(gaussians_or_means, Gaussians):
         g = gaussians_or_means
         if sigmas_or_covariances is not None:
@@ -206,7 +212,7 @@ def path_risk(
         the AV@R-closest Gaussian (-1 where there is none).
     """
     fn = "path_risk"
-    means, sigmas_or_covariances, eps, opacities = _map_args(fn, means, sigmas_or_covariances, eps, opacities)
+    means, sigmas_or_covariances, eps, opacities = map_arrays(fn, means, sigmas_or_covariances, eps, opacities)
     if method not in ("auto", "pruned", "brute"):
         raise ValueError(f"{fn}: method must be 'auto', 'pruned' or 'brute', got {method!r}")
     check_positive_int(fn, "segment_samples", segment_samples, minimum=0)
