@@ -68,7 +68,7 @@ def tiles_to_image(x: Array, bins: "TileBins", width: int, height: int) -> Array
 class _Slot(eqx.Module):
     """One list slot of every tile, evaluated at every pixel of the tile."""
 
-    gid: Int[Array, " t"]  # splat index per tile
+    gid: Int[Array, " t"] | None  # splat index per tile (None in the forward traversal)
     in_list: Bool[Array, " t"]  # the tile's list reaches this slot
     dx: Float[Array, "t q"]  # pixel center - splat center, x (px)
     dy: Float[Array, "t q"]

@@ -118,7 +118,7 @@ def _merge(parts, transform: np.ndarray | None = None) -> tuple[np.ndarray, np.n
     return v, np.concatenate(faces)
 
 
-def _pose(x: float, y: float, z: float, yaw_deg: float = 0.0) -> np.ndarray:
+def _pose(x: float, y: float, z: float, yaw_deg: float | int = 0.0) -> np.ndarray:
     t = trimesh.transformations.rotation_matrix(np.deg2rad(yaw_deg), (0, 0, 1))
     t[:3, 3] = (x, y, z)
     return t
