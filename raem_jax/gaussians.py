@@ -15,6 +15,7 @@ scale, the isotropic radius the renderer uses.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import equinox as eqx
 import jax
@@ -112,7 +113,7 @@ class Gaussians(eqx.Module):
         opacities=None,
         rgb=None,
         *,
-        capacity: int | None = None,
+        capacity: int | Literal["bucket"] | None = None,
         dtype=None,
     ) -> "Gaussians":
         """Gaussians from centers (m), standard deviations (m), opacities in (0, 1) and colors.

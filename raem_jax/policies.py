@@ -34,7 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from . import fisher, risk
 from ._checks import check_number, check_positive_int
@@ -339,7 +339,7 @@ del _policy
 
 # ---------------------------------------------------------------------------------- masks
 def policy_mask(
-    name: str | Policy, gaussians: Gaussians, path: Float[Array, "k 3"], config: PolicyConfig = PolicyConfig()
+    name: str | Policy, gaussians: Gaussians, path: Float[ArrayLike, "k 3"], config: PolicyConfig = PolicyConfig()
 ) -> Bool[Array, " n"] | None:
     """The Gaussian mask M(p) of a masked policy (SPEC 7); None for an unmasked one."""
     policy = get_policy(name)
@@ -356,7 +356,7 @@ def policy_mask(
 def select(
     name: str | Policy,
     gaussians: Gaussians,
-    path: Float[Array, "k 3"],
+    path: Float[ArrayLike, "k 3"],
     candidates: Camera | Sequence[Camera],
     state: TrainState | None,
     key: PRNGKeyArray | None,

@@ -103,7 +103,7 @@ def dense_weights(params, cam: Camera, keep=None):
 
 def dense_image(g: Gaussians, cam: Camera):
     """(H, W, 5) rgb, depth, silhouette of the active Gaussians from :func:`dense_weights` (differentiable)."""
-    w, z = dense_weights(params_of(g), cam, keep=np.asarray(g.mask) > 0.5)
+    w, z = dense_weights(params_of(g), cam, keep=g.mask > 0.5)
     feats = jnp.concatenate([g.rgb, z[:, None], jnp.ones_like(z)[:, None]], 1)
     return (w @ feats).reshape(cam.height, cam.width, 5)
 
