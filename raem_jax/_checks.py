@@ -9,6 +9,10 @@ path, a frame or a PLY).
 from __future__ import annotations
 
 import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "MissingFileError",
+    "atomic_write",
     "check_number",
     "check_positive_int",
     "float_leaf",
@@ -80,3 +85,30 @@ def check_number(fn: str, name: str, value, *, lo=None, hi=None, lo_open=False, 
             rng = ""
         raise ValueError(f"{fn}: {name} must be a finite number{rng}, got {value!r}")
     return v
+
+
+def atomic_write(path, write: Callable[[str], None], *, make_parents: bool = True) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place.
+
+    A reader never sees a half-written file, and a failed write leaves no temporary file. The
+    file gets the permissions of a plain ``open`` (the umask's). With ``make_parents=False`` a
+    missing folder is a :class:`MissingFileError` naming it.
+    """
+    path = Path(path)
+    folder = path.parent
+    if make_parents:
+        folder.mkdir(parents=True, exist_ok=True)
+    elif not folder.is_dir():
+        raise MissingFileError(f"the folder of {str(path)!r} does not exist ({folder})")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

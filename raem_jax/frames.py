@@ -17,14 +17,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, UInt8
 
-from ._checks import MissingFileError
+from ._checks import MissingFileError, atomic_write
 from .camera import Camera
 
 __all__ = [
@@ -91,20 +89,6 @@ def _check_depth(depth: np.ndarray, what, shape=None) -> None:
         raise FrameFileError(f"{what}: depth must be finite and non-negative (0 = no hit)")
 
 
-def _atomic(path: Path, write) -> None:
-    """Run ``write(tmp_path)`` on a temporary file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix + ".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _existing(path) -> Path:
     p = Path(path)
     if not p.is_file():
@@ -119,7 +103,7 @@ def write_rgb(path, rgb: UInt8[np.ndarray, "h w 3"]) -> None:
 
     rgb = np.asarray(rgb)
     _check_rgb(rgb, f"write_rgb({path})")
-    _atomic(Path(path), lambda tmp: Image.fromarray(rgb, mode="RGB").save(tmp, format="PNG"))
+    atomic_write(Path(path), lambda tmp: Image.fromarray(rgb, mode="RGB").save(tmp, format="PNG"))
 
 
 def read_rgb(path, *, shape: tuple[int, int] | None = None) -> UInt8[np.ndarray, "h w 3"]:
@@ -151,7 +135,7 @@ def write_depth(path, depth: Float[np.ndarray, "h w"]) -> None:
         with OpenEXR.File(header, {"Z": data}) as f:
             f.write(tmp)
 
-    _atomic(Path(path), write)
+    atomic_write(Path(path), write)
 
 
 def read_depth(path, *, shape: tuple[int, int] | None = None) -> Float[np.ndarray, "h w"]:
@@ -238,7 +222,7 @@ def write_frame(directory, index: int, frame: Frame) -> None:
     entries.append({"index": int(index), "rgb": rgb_rel, "depth": depth_rel, "camera": camera_to_dict(frame.camera)})
     meta["frames"] = sorted(entries, key=lambda e: e["index"])
     text = json.dumps(meta, indent=1)
-    _atomic(directory / INDEX_FILE, lambda tmp: Path(tmp).write_text(text))
+    atomic_write(directory / INDEX_FILE, lambda tmp: Path(tmp).write_text(text))
 
 
 def write_frames(directory, frames) -> None:

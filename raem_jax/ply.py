@@ -29,15 +29,15 @@ folder) raises :class:`~raem_jax._checks.MissingFileError`, both a ``FileNotFoun
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from ._checks import MissingFileError
+from ._checks import MissingFileError, atomic_write
 from .gaussians import Gaussians
 
 __all__ = ["SH_C0", "PLY_PROPERTIES", "save_ply", "load_ply"]
@@ -97,30 +97,11 @@ def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property float {name}" for name in PLY_PROPERTIES]
     header += ["end_header", ""]
-    _atomic_write(os.fspath(path), "\n".join(header).encode("ascii") + data.tobytes())
-
-
-def _atomic_write(path: str, payload: bytes) -> None:
-    """Write ``payload`` to ``path`` via a temporary file in the same folder and a rename."""
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise MissingFileError(f"save_ply: the folder of {path!r} does not exist ({folder})")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+    payload = "\n".join(header).encode("ascii") + data.tobytes()
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+        atomic_write(path, lambda tmp: Path(tmp).write_bytes(payload), make_parents=False)
+    except MissingFileError as e:
+        raise MissingFileError(f"save_ply: {e}") from None
 
 
 # ------------------------------------------------------------------------------------ import

@@ -23,7 +23,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -31,6 +30,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import MissingFileError, atomic_write
 from ..camera import Camera, stack_cameras
 from ..config import dump_config, load_config
 from ..frames import Frame, camera_from_dict, camera_to_dict
@@ -242,17 +242,10 @@ class Mapper:
             arrays[f"g_{name}"] = np.asarray(getattr(g, name))
         for i, f in enumerate(self._frames):
             arrays[f"rgb_{i}"], arrays[f"depth_{i}"] = f.rgb, f.depth
-        if not path.parent.is_dir():
-            raise MappingError(f"Mapper.save: folder {path.parent} does not exist")
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+            atomic_write(path, lambda tmp: _savez(tmp, arrays), make_parents=False)
+        except MissingFileError as e:
+            raise MappingError(f"Mapper.save: {e}") from None
 
     @classmethod
     def restore(cls, path: str | os.PathLike) -> "Mapper":
@@ -277,6 +270,11 @@ class Mapper:
         mapper._steps = [MappingStep.from_dict(s) for s in meta["steps"]]
         mapper._pair_capacity = {int(c): int(p) for c, p in meta["pair_capacity"].items()}
         return mapper
+
+
+def _savez(path: str, arrays: dict) -> None:
+    with open(path, "wb") as fh:  # a file object: np.savez would add ".npz" to a path
+        np.savez(fh, **arrays)
 
 
 def fit_views(frames: Iterable[Frame], config: MappingConfig | None = None, seed: int = 0) -> Gaussians:
