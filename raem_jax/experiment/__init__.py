@@ -1,0 +1,37 @@
+"""The staged risk-aware NBV experiment (SPEC 9, 11): config, protocol, run directories, plots.
+
+- :mod:`~raem_jax.experiment.config`: :class:`ExperimentConfig` and its parts, strict TOML loading.
+- :mod:`~raem_jax.experiment.protocol`: :func:`run_experiment` and :class:`Results`.
+- :mod:`~raem_jax.experiment.rundir`: the run directory's layout, atomic writes, resume.
+- :mod:`~raem_jax.experiment.plots`: the run's plots (matplotlib, Agg).
+
+See ``docs/experiment.md``.
+"""
+
+from .config import (
+    CaptureConfig,
+    EvaluationConfig,
+    ExperimentConfig,
+    PolicySection,
+    ProtocolConfig,
+    SceneConfig,
+    load_experiment_config,
+    stage1_policy,
+)
+from .protocol import Results, run_experiment, stage1_key
+from .rundir import RunDirError
+
+__all__ = [
+    "CaptureConfig",
+    "EvaluationConfig",
+    "ExperimentConfig",
+    "PolicySection",
+    "ProtocolConfig",
+    "Results",
+    "RunDirError",
+    "SceneConfig",
+    "load_experiment_config",
+    "run_experiment",
+    "stage1_key",
+    "stage1_policy",
+]

@@ -1,0 +1,528 @@
+"""The staged risk-aware NBV protocol (SPEC 9): capture, fit, select, capture again, evaluate.
+
+:func:`run_experiment` runs one :class:`~raem_jax.experiment.config.ExperimentConfig` into a run
+directory (:mod:`raem_jax.experiment.rundir`):
+
+- **Step 0**, the initial view: the config's ``initial_views``, or by default a camera above the
+  path's first waypoint at ``initial_height`` over the floor (clamped to the camera heights) that
+  looks at the path's centroid. Each view is captured (pyrender) and fitted
+  (:class:`raem_jax.mapping.Mapper`, ``mapping.iterations`` per view).
+- **Stage 1**, ``stage1_views`` steps: ``stage1_candidates`` fresh candidates within
+  ``stage1_radius`` of the path; the stage-1 policy (the unmasked member of the policy's family,
+  or ``policy.stage1``) picks one; it is captured and fitted.
+- **Stage 2**, ``stage2_views`` steps: candidates within ``stage2_radius`` of the explored map's
+  center (the mean of the active obstacle Gaussians' centers); the policy under test picks,
+  applying its mask. An empty mask falls back to the unmasked score, and the record says so.
+
+Candidates of step k are drawn with ``numpy.random.default_rng([seed, k])`` and the random policy
+uses ``jax.random.fold_in(PRNGKey(seed), k)``, so a step's randomness does not depend on the
+history and a resumed run draws what an uninterrupted one draws. The mapper is seeded with
+``seed``. After every step the map is evaluated (SPEC 9): alpha_k and the AV@R-closest Gaussian
+per waypoint, the W2 per waypoint against ``N(d_hat_k, sigma_hat^2)``, ``w2_mean``, ``w2_joint``,
+the Gaussian count, and the coverage (the fraction of obstacle-surface samples within
+``coverage_radius`` of the path seen by at least one captured view: projected inside a view, in
+front of it, and within 2 cm + 2 % of its depth there).
+
+Resume: a rerun on the same directory restores the mapper saved after the last finished step and
+continues; on the CPU it ends with bitwise the same records and metrics as an uninterrupted run
+(wall times aside). On a GPU, XLA's reductions may be ordered differently between runs, so the
+last bits of losses and scores may differ, and a near-tie between candidates may then pick another.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .. import config as _config
+from ..camera import Camera, look_at, stack_cameras
+from ..frames import Frame, camera_to_dict, write_frame
+from ..gaussians import Gaussians
+from ..mapping import Mapper
+from ..ply import save_ply
+from ..policies import _MASKED, policy_mask
+from . import plots, rundir
+from .config import ExperimentConfig, ProtocolConfig, stage1_policy
+
+__all__ = ["Results", "run_experiment", "build_scene", "initial_cameras", "stage1_key", "surface_coverage"]
+
+#: Progress callback: ``progress(step, total_steps, phase)``, phase e.g. "stage 1: score 250 candidates".
+Progress = Callable[[int, int, str], None]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Results:
+    """A finished run: its directory, config, metrics (``metrics.json``), step records and final map."""
+
+    out_dir: Path
+    config: ExperimentConfig
+    metrics: dict
+    steps: tuple[dict, ...]
+    gaussians: Gaussians
+
+
+def build_scene(config: ExperimentConfig):
+    """The :class:`raem_jax.scenes.Scene` of ``config.scene`` (procedural by name, or a user mesh with its path)."""
+    from ..scenes import load_scene, procedural
+
+    sc = config.scene
+    if sc.mesh is None:
+        scene = procedural(sc.name)
+    else:
+        scene = load_scene(sc.mesh, scale=sc.scale, up=sc.up, path_file=sc.path, floor_height=sc.floor_height)
+    if len(scene.path) == 0:
+        raise ValueError(f"scene {scene.name!r} has no path")
+    return scene
+
+
+def initial_cameras(config: ExperimentConfig, scene) -> list[Camera]:
+    """The initial views (SPEC 9): the config's poses, or the default view above the first waypoint."""
+    cap, prot = config.capture, config.protocol
+    kw = dict(width=cap.width, height=cap.height, fov_deg=cap.fov_deg)
+    if prot.initial_views:
+        return [look_at(v[:3], v[3:], (0.0, 0.0, 1.0), **kw) for v in prot.initial_views]
+    path = np.asarray(scene.path, float)
+    h = float(np.clip(prot.initial_height, *prot.heights))
+    eye = np.array([path[0, 0], path[0, 1], scene.floor_height + h])
+    return [look_at(eye, path.mean(0), (0.0, 0.0, 1.0), **kw)]
+
+
+def stage1_key(config: ExperimentConfig) -> str:
+    """The part of ``config`` that stage 1 depends on, as TOML: runs with equal keys share stage 1.
+
+    The stage-2 policy and protocol fields are set to neutral values; the mask parameters too when
+    the stage-1 policy is unmasked.
+    """
+    name = stage1_policy(config)
+    pol = dataclasses.replace(config.policy, name=name, stage1=None)
+    if name not in _MASKED:
+        pol = dataclasses.replace(pol, beta1=0.2, beta2=1.0, radius=1.0)
+    d = ProtocolConfig()
+    prot = dataclasses.replace(
+        config.protocol, stage2_views=d.stage2_views, stage2_candidates=d.stage2_candidates, stage2_radius=d.stage2_radius
+    )
+    return _config.dump_config(dataclasses.replace(config, policy=pol, protocol=prot))
+
+
+# --------------------------------------------------------------------------------- evaluation
+def _polyline_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """3D distance from points (M, 3) to the path's polyline."""
+    if len(path) == 1:
+        return np.linalg.norm(points - path[0], axis=1)
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(np.einsum("mkd,kd->mk", points[:, None] - a[None], ab) / np.maximum(np.sum(ab**2, -1), 1e-18), 0, 1)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.min(np.linalg.norm(points[:, None] - closest, axis=-1), axis=1)
+
+
+def _coverage_samples(scene, path: np.ndarray, radius: float, count: int = 20000) -> np.ndarray:
+    import trimesh
+
+    samples, _ = trimesh.sample.sample_surface(scene.obstacle_mesh(), count, seed=0)
+    samples = np.asarray(samples, np.float64)
+    return samples[_polyline_distance(samples, path) <= radius]
+
+
+def surface_coverage(samples: np.ndarray, frames) -> np.ndarray:
+    """Which surface samples (M, 3) at least one of ``frames`` sees (projected inside, depth-consistent).
+
+    Arguments:
+        samples: world points on the obstacle surface.
+        frames: captured :class:`raem_jax.frames.Frame` views.
+
+    Returns:
+        bool (M,). A sample is seen by a view when it projects into the image in front of the
+        camera and its z-depth is within 2 cm + 2 % of the view's depth at that pixel.
+    """
+    seen = np.zeros(len(samples), bool)
+    hom = np.column_stack([samples, np.ones(len(samples))])
+    for f in frames:
+        c = f.camera
+        pc = hom @ np.asarray(c.w2c, np.float64).T
+        z = pc[:, 2]
+        zs = np.where(z > c.near, z, 1.0)
+        u = np.floor(float(c.fx) * pc[:, 0] / zs + float(c.cx)).astype(np.int64)
+        v = np.floor(float(c.fy) * pc[:, 1] / zs + float(c.cy)).astype(np.int64)
+        inside = (z > c.near) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        d = np.zeros(len(samples))
+        d[inside] = f.depth[v[inside], u[inside]]
+        seen |= inside & (d > 0) & (np.abs(z - d) <= 0.02 + 0.02 * z)
+    return seen
+
+
+class _Evaluator:
+    """The evaluation of a map against the scene's ground truth (SPEC 9), set up once per run."""
+
+    def __init__(self, config: ExperimentConfig, scene, pc):
+        from ..groundtruth import surface_distance
+
+        self.path = np.asarray(scene.path, np.float64)
+        self.pc = pc
+        self.sigma_hat = config.evaluation.sigma_hat
+        self.d_hat = surface_distance(scene, self.path, include_floor=not config.policy.floor_rule)
+        self.samples = _coverage_samples(scene, self.path, config.protocol.coverage_radius)
+
+    def obstacles(self, g: Gaussians):
+        from ..risk import obstacle_mask
+
+        return obstacle_mask(g, self.pc.floor_height, margin=self.pc.floor_margin, min_opacity=self.pc.min_opacity)
+
+    def __call__(self, g: Gaussians, frames) -> dict:
+        from ..metrics import closest_distance, path_w2
+        from ..risk import path_risk
+
+        obst = self.obstacles(g)
+        spread = g.covariances() if g.is_anisotropic else g.sigmas
+        alpha, index = path_risk(self.path, g.means, spread, self.pc.eps, obstacle_mask=obst)
+        mu, sigma = closest_distance(self.path, g.means, spread, self.pc.eps, obstacle_mask=obst)
+        per, mean, joint = path_w2(mu, sigma, self.d_hat, self.sigma_hat)
+        cov = surface_coverage(self.samples, frames)
+        return {
+            "alpha": np.asarray(alpha, np.float64).tolist(),
+            "closest": np.asarray(index).astype(int).tolist(),
+            "mu": np.asarray(mu, np.float64).tolist(),
+            "sigma": np.asarray(sigma, np.float64).tolist(),
+            "w2": np.asarray(per, np.float64).tolist(),
+            "w2_mean": float(mean),
+            "w2_joint": float(joint),
+            "num_gaussians": int(np.asarray(g.active_bool).sum()),
+            "obstacle_gaussians": int(np.asarray(obst).sum()),
+            "coverage": float(cov.mean()) if len(cov) else float("nan"),
+        }
+
+
+# --------------------------------------------------------------------------------- the run
+class _Run:
+    """The state of one run while it steps: scene, renderer, mapper, evaluator, output directory."""
+
+    def __init__(self, config: ExperimentConfig, out: Path, progress: Progress | None):
+        self.config, self.out = config, out
+        self.progress = progress or (lambda step, total, phase: None)
+        self.scene = build_scene(config)
+        self.pc = config.policy.policy_config(self.scene.floor_height)
+        self.total = config.protocol.num_steps
+        self.evaluate = _Evaluator(config, self.scene, self.pc)
+        self.mapper: Mapper | None = None
+        self._gt = None
+
+    @property
+    def gt(self):
+        if self._gt is None:
+            from ..groundtruth import RGBDRenderer
+
+            self._gt = RGBDRenderer(self.scene)
+        return self._gt
+
+    def close(self):
+        if self._gt is not None:
+            self._gt.close()
+            self._gt = None
+
+    def stage(self, step: int) -> int:
+        return 0 if step == 0 else (1 if step <= self.config.protocol.stage1_views else 2)
+
+    def capture(self, camera: Camera) -> Frame:
+        rgb, depth = self.gt.render(camera)
+        return Frame(rgb, depth, camera)
+
+    def fit(self, frame: Frame, step: int):
+        """Add ``frame`` to the map; write it into ``frames/`` (its index is its place in the mapper)."""
+        index = len(self.mapper.frames)
+        ms = self.mapper.add_frame(frame)
+        write_frame(self.out / "frames", index, frame)
+        return ms
+
+    def commit(self, record: dict) -> None:
+        """Save the mapper after this step, then log the step (the commit point), then drop older states."""
+        step = record["step"]
+        (self.out / rundir.STATE_DIR).mkdir(parents=True, exist_ok=True)
+        self.mapper.save(rundir.state_path(self.out, step))
+        if step == self.config.protocol.stage1_views:
+            shutil.copyfile(rundir.state_path(self.out, step), rundir.state_path(self.out, None))
+        rundir.append_step(self.out, record)
+        for old in (self.out / rundir.STATE_DIR).glob("step_*.mapper"):
+            if old.name != rundir.state_path(self.out, step).name:
+                old.unlink()
+
+    # ------------------------------------------------------------------ steps
+    def initial_step(self) -> dict:
+        t0 = time.perf_counter()
+        cams = initial_cameras(self.config, self.scene)
+        wall = {"capture": 0.0, "fit": 0.0}
+        mapping_steps, poses = [], []
+        for cam in cams:
+            self.progress(0, self.total, f"initial view: capture")
+            t = time.perf_counter()
+            frame = self.capture(cam)
+            wall["capture"] += time.perf_counter() - t
+            self.progress(0, self.total, f"initial view: fit ({self.config.mapping.iterations} iterations)")
+            t = time.perf_counter()
+            mapping_steps.append(self.fit(frame, 0).to_dict())
+            wall["fit"] += time.perf_counter() - t
+            poses.append(camera_to_dict(cam))
+        t = time.perf_counter()
+        ev = self.evaluate(self.mapper.gaussians, self.mapper.frames)
+        wall["evaluate"] = time.perf_counter() - t
+        wall["total"] = time.perf_counter() - t0
+        return {"step": 0, "stage": 0, "policy": None, "chosen_poses": poses, "mapping": mapping_steps, **ev, "wall_s": wall}
+
+    def selection_step(self, step: int, h_train=None) -> tuple[dict, object]:
+        """One NBV step; returns its record and H_train on the new map (reused by the next step)."""
+        import jax
+
+        from ..fisher import accumulate, uncertainty_image
+        from ..groundtruth import sample_candidate_cameras
+        from ..policies import TrainState, select
+
+        t0 = time.perf_counter()
+        cfg, prot, cap = self.config, self.config.protocol, self.config.capture
+        stage = self.stage(step)
+        name = stage1_policy(cfg) if stage == 1 else cfg.policy.name
+        g = self.mapper.gaussians
+        wall = {}
+
+        self.progress(step, self.total, f"stage {stage}: sample candidates")
+        t = time.perf_counter()
+        if stage == 1:
+            around, n_cand, radius = "path", prot.stage1_candidates, prot.stage1_radius
+        else:
+            obst = np.asarray(self.evaluate.obstacles(g))
+            means = np.asarray(g.means, np.float64)[obst]
+            around = means.mean(0) if len(means) else np.asarray(self.scene.path, float).mean(0)
+            n_cand, radius = prot.stage2_candidates, prot.stage2_radius
+        cands = sample_candidate_cameras(
+            self.scene, n_cand, around=around, radius=radius, heights=prot.heights, clearance=prot.clearance,
+            seed=np.random.default_rng([cfg.seed, step]), width=cap.width, height=cap.height, fov_deg=cap.fov_deg,
+        )
+        wall["sample"] = time.perf_counter() - t
+
+        self.progress(step, self.total, f"stage {stage}: score {n_cand} candidates ({name})")
+        t = time.perf_counter()
+        cams = stack_cameras([f.camera for f in self.mapper.frames])
+        if h_train is None:
+            h_train = accumulate(g, cams, depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
+        key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
+        sel = select(name, g, self.scene.path, cands, TrainState(h_train, cams), key, config=self.pc)
+        scores = np.asarray(sel.scores, np.float64)
+        wall["score"] = time.perf_counter() - t
+
+        chosen = jax.tree.map(lambda x: x[sel.index], cands)
+        before = np.asarray(uncertainty_image(g, chosen, h_train, lam=self.pc.lam))
+        self.progress(step, self.total, f"stage {stage}: capture")
+        t = time.perf_counter()
+        frame = self.capture(chosen)
+        wall["capture"] = time.perf_counter() - t
+
+        self.progress(step, self.total, f"stage {stage}: fit ({cfg.mapping.iterations} iterations)")
+        t = time.perf_counter()
+        ms = self.fit(frame, step)
+        wall["fit"] = time.perf_counter() - t
+
+        self.progress(step, self.total, f"stage {stage}: evaluate")
+        t = time.perf_counter()
+        g2 = self.mapper.gaussians
+        ev = self.evaluate(g2, self.mapper.frames)
+        h_next = accumulate(g2, stack_cameras([f.camera for f in self.mapper.frames]), depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
+        after = np.asarray(uncertainty_image(g2, chosen, h_next, lam=self.pc.lam))
+        wall["evaluate"] = time.perf_counter() - t
+        if cfg.evaluation.plots:
+            plots.plot_uncertainty(
+                self.out / "plots" / "uncertainty" / f"step_{step:03d}.png", before, after, frame.rgb,
+                title=f"step {step} (stage {stage}, {name}): the chosen view",
+            )
+        masked = name in _MASKED
+        wall["total"] = time.perf_counter() - t0
+        record = {
+            "step": step,
+            "stage": stage,
+            "policy": name,
+            "candidates": {
+                "around": around if isinstance(around, str) else np.asarray(around, float).tolist(),
+                "radius": radius,
+                "w2c": np.asarray(cands.w2c, np.float64).tolist(),
+            },
+            "scores": scores.tolist(),
+            "choice": sel.index,
+            "chosen_poses": [camera_to_dict(chosen)],
+            "masked_policy": masked,
+            "mask_size": sel.mask_size,
+            "mask_empty": bool(masked and sel.mask_size == 0),
+            "fallback": "unmasked score" if sel.fell_back else None,
+            "uncertainty_sum": {"before": float(before.sum()), "after": float(after.sum())},
+            "mapping": [ms.to_dict()],
+            **ev,
+            "wall_s": wall,
+        }
+        return record, h_next
+
+    # ------------------------------------------------------------------ stage-1 reuse
+    def reuse_stage1(self, source: Path) -> list[dict]:
+        """Start from the saved stage 1 of the run in ``source``; returns the copied records."""
+        from ..config import load_config
+
+        src_cfg_file = source / rundir.CONFIG_FILE
+        if not src_cfg_file.is_file():
+            raise rundir.RunDirError(f"--stage1-from {source}: not a run directory (no {rundir.CONFIG_FILE})")
+        src_cfg = load_config(ExperimentConfig, tomllib_load(src_cfg_file))
+        if stage1_key(src_cfg) != stage1_key(self.config):
+            raise rundir.RunDirError(f"--stage1-from {source}: its stage 1 differs from this config's (scene, capture, protocol, mapping, stage-1 policy or seed)")
+        state = rundir.state_path(source, None)
+        n1 = self.config.protocol.stage1_views + 1
+        records = rundir.read_steps(source)[:n1]
+        if not state.is_file() or len(records) < n1:
+            raise rundir.RunDirError(f"--stage1-from {source}: the run has not finished stage 1")
+        self.mapper = Mapper.restore(state)
+        for i, f in enumerate(self.mapper.frames):
+            write_frame(self.out / "frames", i, f)
+        plots_src = source / "plots" / "uncertainty"
+        for r in records:
+            r["reused_from"] = str(source)
+            png = plots_src / f"step_{r['step']:03d}.png"
+            if png.is_file():
+                dst = self.out / "plots" / "uncertainty" / png.name
+                rundir.atomic_write(dst, lambda tmp, png=png: shutil.copyfile(png, tmp))
+        for r in records[:-1]:
+            rundir.append_step(self.out, r)
+        self.commit(records[-1])
+        return records
+
+    # ------------------------------------------------------------------ the end
+    def finish(self, records: list[dict], t_run: float) -> Results:
+        from ..risk import obstacle_mask
+
+        g = self.mapper.gaussians
+        save_ply(self.out / "map.ply", g)
+        last = records[-1]
+        phases = ("sample", "score", "capture", "fit", "evaluate")
+        wall = {p: float(sum(r["wall_s"].get(p, 0.0) for r in records)) for p in phases}
+        wall["steps"] = float(sum(r["wall_s"]["total"] for r in records))
+        stage2 = [r for r in records if r["stage"] == 2]
+        metrics = {
+            "scene": self.scene.name,
+            "policy": self.config.policy.name,
+            "stage1_policy": stage1_policy(self.config),
+            "seed": self.config.seed,
+            "steps": len(records),
+            "views": len(self.mapper.frames),
+            "w2_mean": last["w2_mean"],
+            "w2_joint": last["w2_joint"],
+            "w2_per_waypoint": last["w2"],
+            "alpha": last["alpha"],
+            "closest": last["closest"],
+            "mu": last["mu"],
+            "sigma": last["sigma"],
+            "d_hat": np.asarray(self.evaluate.d_hat, float).tolist(),
+            "sigma_hat": self.config.evaluation.sigma_hat,
+            "eps": self.pc.eps,
+            "num_gaussians": last["num_gaussians"],
+            "coverage": last["coverage"],
+            "w2_mean_per_step": [r["w2_mean"] for r in records],
+            "w2_mean_after_stage1": next((r["w2_mean"] for r in records if r["step"] == self.config.protocol.stage1_views), None),
+            "mask_sizes_stage2": [r["mask_size"] for r in stage2],
+            "mask_empty_steps": [r["step"] for r in records if r.get("mask_empty")],
+            "fallback_steps": [r["step"] for r in records if r.get("fallback")],
+            "wall_s": wall,
+        }
+        if self.config.evaluation.plots:
+            t = time.perf_counter()
+            self._plots(g, records, metrics)
+            wall["plots"] = time.perf_counter() - t
+        wall["run"] = time.perf_counter() - t_run  # this invocation (a resumed run counts its own part)
+        rundir.atomic_write_text(self.out / "metrics.json", rundir.dumps(metrics, indent=1) + "\n")
+        return Results(self.out, self.config, metrics, tuple(records), g)
+
+    def _plots(self, g: Gaussians, records: list[dict], metrics: dict) -> None:
+        from ..risk import obstacle_mask
+
+        title = f"{self.scene.name}, {self.config.policy.name} (stage 1: {metrics['stage1_policy']})"
+        plots.plot_risk(self.out / "plots" / "risk.png", metrics["alpha"], metrics["mu"], metrics["d_hat"], eps=self.pc.eps, title=title)
+        name = self.config.policy.name if self.config.policy.name in _MASKED else "raem_fisherrf"
+        mask = policy_mask(name, g, self.scene.path, self.pc)
+        act = np.asarray(g.active_bool)
+        obst = np.asarray(self.evaluate.obstacles(g))
+        views = []
+        for r in records:
+            for pose in r["chosen_poses"]:
+                c2w = np.linalg.inv(np.asarray(pose["w2c"]))
+                views.append((c2w[:3, 3], c2w[:3, 2], r["stage"]))
+        plots.plot_environment(
+            self.out / "plots" / "environment.png", np.asarray(g.means)[act], obst[act], np.asarray(mask)[act],
+            self.scene.path, views, title=f"{title}; mask M(p) of {name} on the final map",
+        )
+        plots.plot_w2_steps(
+            self.out / "plots" / "w2_steps.png", [r["step"] for r in records], [r["w2_mean"] for r in records],
+            [r["stage"] for r in records], title=title,
+        )
+
+
+def tomllib_load(path: Path) -> dict:
+    import tomllib
+
+    return tomllib.loads(Path(path).read_text())
+
+
+def run_experiment(
+    config: ExperimentConfig,
+    out_dir,
+    *,
+    force: bool = False,
+    stage1_from=None,
+    progress: Progress | None = None,
+) -> Results:
+    """Run the staged protocol of ``config`` into ``out_dir`` (resuming an earlier run there).
+
+    Arguments:
+        config: the experiment.
+        out_dir: the run directory (SPEC 11). An earlier run of the same config there is resumed
+            after its last finished step; a run of another config is an error unless ``force``.
+        force: start afresh on a run directory of another config.
+        stage1_from: a run directory whose finished stage 1 this run starts from (same
+            :func:`stage1_key`); the result equals running stage 1 again.
+        progress: called as ``progress(step, total_steps, phase)`` before each phase.
+
+    Returns:
+        :class:`Results`. Raises ``ValueError`` (:class:`~raem_jax.experiment.rundir.RunDirError`,
+        :class:`~raem_jax.config.ConfigError`, scene errors) for bad input, before any work.
+    """
+    if not isinstance(config, ExperimentConfig):
+        raise TypeError(f"run_experiment: expected an ExperimentConfig, got {type(config).__name__}")
+    t_run = time.perf_counter()
+    out = Path(out_dir)
+    if stage1_from is not None:
+        stage1_from = Path(stage1_from)
+        if not (stage1_from / rundir.CONFIG_FILE).is_file():
+            raise rundir.RunDirError(f"--stage1-from {stage1_from}: not a run directory (no {rundir.CONFIG_FILE})")
+        if stage1_from.resolve() == out.resolve():
+            raise rundir.RunDirError("--stage1-from: the source must be another run directory")
+    rundir.prepare(out, _config.dump_config(config), force=force)
+    records = rundir.read_steps(out)
+    run = _Run(config, out, progress)
+    try:
+        if records:
+            state = rundir.state_path(out, len(records) - 1)
+            if not state.is_file():
+                raise rundir.RunDirError(f"{out}: the mapper state of step {len(records) - 1} is missing; use --force to start afresh")
+            run.mapper = Mapper.restore(state)
+        elif stage1_from is not None and config.protocol.stage1_views >= 0:
+            records = run.reuse_stage1(stage1_from)
+        else:
+            run.mapper = Mapper(config.mapping, seed=config.seed)
+            record = run.initial_step()
+            run.commit(record)
+            records = [record]
+        h_train = None
+        for step in range(len(records), run.total):
+            record, h_train = run.selection_step(step, h_train)
+            run.commit(record)
+            records.append(record)
+        run.progress(run.total, run.total, "metrics and plots")
+        return run.finish(records, t_run)
+    finally:
+        run.close()

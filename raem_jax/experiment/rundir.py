@@ -1,0 +1,154 @@
+"""The run directory of SPEC 11: its layout, atomic writes, the config check and the step log.
+
+Layout::
+
+    config.toml        the resolved config (what ran)
+    frames/            captured views: rgb/*.png, depth/*.exr (float32 z-depth), frames.json (cameras)
+    steps.jsonl        one JSON record per finished step (the initial view, then each selection)
+    state/             the mapper after the latest step and after stage 1 (resume, stage-1 reuse)
+    map.ply            the final map (3DGS layout)
+    metrics.json       the evaluation of the final map
+    plots/             risk along the path, masked environment, uncertainty images
+
+Every file is written to a temporary file beside it and renamed into place, so a run killed at
+any moment leaves each file either whole or absent. ``steps.jsonl`` is the commit log: a step
+counts as finished once its record is in it, and the mapper state of that step is written before
+the record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+__all__ = [
+    "RunDirError",
+    "atomic_write",
+    "atomic_write_text",
+    "prepare",
+    "read_steps",
+    "append_step",
+    "state_path",
+    "STAGE1_STATE",
+]
+
+CONFIG_FILE = "config.toml"
+STEPS_FILE = "steps.jsonl"
+STATE_DIR = "state"
+STAGE1_STATE = "stage1.mapper"
+#: What a run writes; ``--force`` removes these and nothing else.
+RUN_ENTRIES = (CONFIG_FILE, STEPS_FILE, STATE_DIR, "frames", "map.ply", "metrics.json", "plots")
+
+
+class RunDirError(ValueError):
+    """An output directory that cannot be used: another config, not a run directory, a corrupt log."""
+
+
+def atomic_write(path, write) -> None:
+    """Call ``write(tmp)`` on a temporary path beside ``path``, then rename it into place.
+
+    Arguments:
+        path: the destination file.
+        write: a function writing the file's content to the path it is given.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (see :func:`atomic_write`)."""
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def _json_safe(x):
+    """JSON-ready values: non-finite floats become the strings "inf", "-inf", "nan"."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def dumps(obj, indent=None) -> str:
+    """Strict JSON text of ``obj`` (non-finite floats as strings, so any JSON reader parses it)."""
+    return json.dumps(_json_safe(obj), indent=indent, allow_nan=False)
+
+
+def prepare(out_dir, config_text: str, *, force: bool = False) -> bool:
+    """Make ``out_dir`` ready for a run of ``config_text``; True when it resumes an earlier run.
+
+    Arguments:
+        out_dir: the run directory (created when absent).
+        config_text: the resolved config as TOML (``dump_config``).
+        force: start afresh on a run directory of another config (its run files are removed).
+
+    Returns:
+        Whether the directory holds an earlier run of the same config (to be resumed).
+        Raises :class:`RunDirError` for a non-empty directory that is not a run directory, or
+        a run directory of another config without ``force``.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"output {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        cfg = out / CONFIG_FILE
+        if not cfg.is_file():
+            raise RunDirError(f"output directory {out} is not empty and holds no run (no {CONFIG_FILE}); choose another --out")
+        if cfg.read_text() == config_text:
+            return True
+        if not force:
+            raise RunDirError(f"output directory {out} holds a run of a different config; use --force to start it afresh, or another --out")
+        for name in RUN_ENTRIES:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / CONFIG_FILE, config_text)
+    return False
+
+
+def read_steps(out_dir) -> list[dict]:
+    """The finished steps' records of a run directory (``steps.jsonl``), in order."""
+    p = Path(out_dir) / STEPS_FILE
+    if not p.is_file():
+        return []
+    records = []
+    for n, line in enumerate(p.read_text().splitlines(), 1):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise RunDirError(f"{p}: line {n} is not valid JSON ({e}); remove the run directory or use --force") from None
+    for k, r in enumerate(records):
+        if r.get("step") != k:
+            raise RunDirError(f"{p}: record {k} has step {r.get('step')!r}; the log is out of order")
+    return records
+
+
+def append_step(out_dir, record: dict) -> None:
+    """Add one step's record to ``steps.jsonl`` (the whole file rewritten atomically)."""
+    p = Path(out_dir) / STEPS_FILE
+    old = p.read_text() if p.is_file() else ""
+    atomic_write_text(p, old + dumps(record) + "\n")
+
+
+def state_path(out_dir, step: int | None = None) -> Path:
+    """The mapper state after ``step`` (None: the stage-1 state) in a run directory."""
+    name = STAGE1_STATE if step is None else f"step_{step:03d}.mapper"
+    return Path(out_dir) / STATE_DIR / name
