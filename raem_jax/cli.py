@@ -1,21 +1,26 @@
-"""The ``raem`` command line (argparse with subcommands; later stages add ``run``, ``sweep``, ``report``).
+"""The ``raem`` command line: ``raem run``, ``raem demo``, ``raem risk`` (argparse subcommands).
 
-``raem demo`` is the main job on the embedded ``default`` scene, until the staged experiment
-(SPEC 9) exists: ground-truth RGB-D views (pyrender), a Gaussian map initialized from them (SPEC 5's
-unprojection, not yet fitted), the per-waypoint risk table (SPEC 6, 7: alpha_k, the AV@R-closest
-obstacle Gaussian, the masking radius r_mask(k), the obstacle Gaussians in that ball; SPEC 9: the
-exact clearance d_hat_k and W2), and the next-best view among candidates by FisherRF and
-RaEM-FisherRF (SPEC 8). ``--out DIR`` writes the frames, the map (PLY) and the results (JSON).
-``raem demo --toy`` prints the risk table alone for a few dozen hand-placed Gaussians.
+- ``raem run CONFIG [--out DIR] [--set key=value ...] [--force] [--stage1-from DIR]`` runs the
+  staged experiment of SPEC 9 (:func:`raem_jax.experiment.run_experiment`) into a run directory
+  (SPEC 11), resuming an earlier run of the same config there.
+- ``raem demo [--out DIR]`` is the main job: the quick protocol (``experiments/configs/quick.toml``)
+  on the default scene for FisherRF and RaEM-FisherRF, sharing one stage 1, then the W2 table of
+  both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
+  a few dozen hand-placed Gaussians (no rendering, no fitting).
+- ``raem risk MAP.ply --path PATH.csv`` prints the risk table (alpha_k, the AV@R-closest Gaussian,
+  r_mask, the masked count) of a 3DGS PLY made by any tool, anisotropic covariances included.
+
+Arguments, input files and the output folder are checked before any work; an error is one line
+on stderr (``raem: error: ...``) and exit status 2, never a traceback. Progress goes to stderr:
+a bar rewritten in place on a terminal, plain lines otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -24,9 +29,103 @@ import numpy as np
 from .gaussians import Gaussians
 from .risk import environment_mask, masking_radius, obstacle_mask, path_risk
 
-__all__ = ["main", "demo_scene", "scene_demo"]
+__all__ = ["main", "demo_scene", "QUICK_CONFIG"]
+
+#: The demo's protocol (also what the tests run end to end).
+QUICK_CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "quick.toml"
+#: The paper's masking-radius scale beta_1 (SPEC 7).
+PAPER_BETA1 = 0.2
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("raem_jax")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        return "unknown"
+
+
+# ------------------------------------------------------------------------------------ progress
+class Progress:
+    """Progress of a run on ``stream``: one bar rewritten in place on a terminal, plain lines otherwise."""
+
+    def __init__(self, stream=None, *, label: str = "", width: int = 24):
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.label, self.width, self.t0 = label, width, time.perf_counter()
+        self._open = False
+
+    def __call__(self, step: int, total: int, phase: str) -> None:
+        t = time.perf_counter() - self.t0
+        head = f"{self.label}: " if self.label else ""
+        if self.tty:
+            filled = int(round(self.width * step / max(total, 1)))
+            bar = "#" * filled + "-" * (self.width - filled)
+            self.stream.write(f"\r\x1b[K{head}[{bar}] step {min(step, total)}/{total} {phase} ({t:.0f} s)")
+            self._open = True
+        else:
+            self.stream.write(f"{head}step {min(step, total)}/{total}: {phase} ({t:.0f} s)\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        """End the bar's line (terminal only)."""
+        if self._open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._open = False
+
+
+# ------------------------------------------------------------------------------------ raem run
+def _load(config_file: str, overrides: Sequence[str]):
+    from .experiment import load_experiment_config
+
+    p = Path(config_file)
+    if not p.is_file():
+        raise ValueError(f"config file not found: {p}")
+    return load_experiment_config(p, overrides)
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .experiment import run_experiment
+
+    config = _load(args.config, args.set or [])
+    out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
+    _check_out(out)
+    bar = Progress(label=f"raem run {out}")
+    try:
+        results = run_experiment(config, out, force=args.force, stage1_from=args.stage1_from, progress=bar)
+    finally:
+        bar.close()
+    m = results.metrics
+    _print_w2_table({config.policy.name: m}, m["d_hat"])
+    sizes = ", ".join(str(s) for s in m["mask_sizes_stage2"]) or "none"
+    print(f"stage-2 mask sizes ({config.policy.name}): {sizes}; empty at steps {m['mask_empty_steps'] or 'none'}")
+    print(f"coverage of the obstacle surface near the path: {m['coverage']:.1%}; {m['num_gaussians']} Gaussians")
+    print(f"run directory: {out}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ tables
+def _print_w2_table(metrics_by_policy: dict, d_hat) -> None:
+    names = list(metrics_by_policy)
+    print(f"{'k':>3} {'d_hat [m]':>10} " + " ".join(f"{'W2 ' + n:>20}" for n in names))
+    for k, d in enumerate(d_hat):
+        print(f"{k:>3} {d:10.4f} " + " ".join(f"{_num(metrics_by_policy[n]['w2_per_waypoint'][k]):>20}" for n in names))
+    print(f"{'mean':>3} {'':>10} " + " ".join(f"{_num(metrics_by_policy[n]['w2_mean']):>20}" for n in names))
+    print(f"{'joint':>3}{'':>10} " + " ".join(f"{_num(metrics_by_policy[n]['w2_joint']):>20}" for n in names))
+
+
+def _num(x) -> str:
+    return x if isinstance(x, str) else f"{x:.4f}"
+
+
+# ------------------------------------------------------------------------------------ raem demo
 def demo_scene(seed: int = 0) -> tuple[Gaussians, np.ndarray, float]:
     """A built-in example: (Gaussians, 10 waypoints at 0.3 m height, floor height 0.0).
 
@@ -46,172 +145,196 @@ def demo_scene(seed: int = 0) -> tuple[Gaussians, np.ndarray, float]:
     return Gaussians.create(means, sigmas, opacities, dtype=np.float32), waypoints.astype(np.float32), 0.0
 
 
+def _risk_table(waypoints, means, spread, obstacles, eps, beta1, beta2) -> tuple[list, int]:
+    """Rows (k, p_k, alpha_k, closest, r_mask, masked count) and the size of the union M(p)."""
+    alpha, index = path_risk(waypoints, means, spread, eps, obstacle_mask=obstacles)
+    radius = masking_radius(alpha, beta1, beta2)
+    rows = []
+    for k, p in enumerate(np.asarray(waypoints)):
+        m = environment_mask(waypoints[k : k + 1], means, radius[k], obstacle_mask=obstacles)
+        rows.append((k, p, float(alpha[k]), int(index[k]), float(radius[k]), int(np.asarray(m).sum())))
+    union = int(np.asarray(environment_mask(waypoints, means, radius, obstacle_mask=obstacles)).sum())
+    return rows, union
+
+
+def _print_risk_rows(rows) -> None:
+    print(f"{'k':>3} {'x':>6} {'y':>6} {'z':>6} {'alpha_k [m]':>12} {'closest':>8} {'r_mask [m]':>11} {'masked':>7}")
+    for k, p, a, i, r, c in rows:
+        print(f"{k:>3} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f} {a:12.4f} {i:>8d} {r:11.4f} {c:>7d}")
+
+
 def _toy_demo(args: argparse.Namespace) -> int:
     g, waypoints, floor = demo_scene(args.seed)
     obstacles = obstacle_mask(g, floor)
-    alpha, index = path_risk(waypoints, g.means, g.sigmas, args.eps, obstacle_mask=obstacles)
-    radius = masking_radius(alpha, args.beta1, args.beta2)
-    masked = np.stack([np.asarray(environment_mask(waypoints[k : k + 1], g.means, radius[k], obstacle_mask=obstacles)) for k in range(len(waypoints))])
-    union = np.asarray(environment_mask(waypoints, g.means, radius, obstacle_mask=obstacles))
+    rows, union = _risk_table(waypoints, g.means, g.sigmas, obstacles, args.eps, args.beta1, args.beta2)
     print(f"raem demo: {g.capacity} Gaussians ({int(np.sum(obstacles))} obstacles above the floor), {len(waypoints)} waypoints, eps = {args.eps}, beta1 = {args.beta1}, beta2 = {args.beta2}")
-    print(f"{'k':>3} {'x':>6} {'y':>6} {'z':>6} {'alpha_k [m]':>12} {'closest':>8} {'r_mask [m]':>11} {'masked':>7}")
-    for k, p in enumerate(waypoints):
-        a = float(alpha[k])
-        print(f"{k:>3} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f} {a:12.4f} {int(index[k]):>8d} {float(radius[k]):11.4f} {int(masked[k].sum()):>7d}")
-    print(f"masked environment M(p): {int(union.sum())} of {int(np.sum(obstacles))} obstacle Gaussians")
+    _print_risk_rows(rows)
+    print(f"masked environment M(p): {union} of {int(np.sum(obstacles))} obstacle Gaussians")
     return 0
 
 
-def scene_demo(
-    scene_name: str = "default",
-    *,
-    views: int = 3,
-    candidates: int = 32,
-    size: int = 128,
-    stride: int = 2,
-    eps: float = 0.1,
-    beta1: float = 0.2,
-    beta2: float = 1.0,
-    seed: int = 0,
-) -> dict:
-    """Ground truth, an initial map, the risk table and a next-best-view pick on a procedural scene.
-
-    Returns the scene, the captured frames, the map and a results dict (per-waypoint arrays and
-    one entry per policy: chosen candidate, its score, mask size, fallback).
-    """
-    import jax
-
-    from . import groundtruth, metrics, policies
-    from .camera import unstack_cameras
-    from .frames import Frame
-    from .mapping import unproject
-    from .scenes import procedural
-
-    scene = procedural(scene_name)
-    cams = groundtruth.sample_candidate_cameras(scene, views + candidates, seed=seed, width=size, height=size)
-    all_cams = unstack_cameras(cams)
-    captured, cand = all_cams[:views], jax.tree.map(lambda x: x[views:], cams)
-    with groundtruth.RGBDRenderer(scene) as gt:
-        frames = [Frame(*gt.render(c), c) for c in captured]
-    g = unproject(frames[0].rgb, frames[0].depth, captured[0], stride=stride)
-    for f in frames[1:]:
-        g = g.append(unproject(f.rgb, f.depth, f.camera, stride=stride))
-
-    path = np.asarray(scene.path)
-    obstacles = obstacle_mask(g, scene.floor_height)
-    alpha, index = path_risk(path, g.means, g.sigmas, eps, obstacle_mask=obstacles)
-    radius = masking_radius(alpha, beta1, beta2)
-    masked = [int(np.asarray(environment_mask(path[k : k + 1], g.means, radius[k], obstacle_mask=obstacles)).sum()) for k in range(len(path))]
-    d_hat = groundtruth.surface_distance(scene, path)
-    mu, sigma = metrics.closest_distance(path, g.means, g.sigmas, eps, obstacle_mask=obstacles)
-    w2, w2_mean, w2_joint = metrics.path_w2(mu, sigma, d_hat)
-
-    state = policies.train_state(g, captured)
-    config = policies.PolicyConfig(eps=eps, beta1=beta1, beta2=beta2, floor_height=scene.floor_height)
-    picks = {}
-    for name in ("fisherrf", "raem_fisherrf", "random"):
-        sel = policies.select(name, g, path, cand, state, jax.random.PRNGKey(seed), config=config)
-        picks[name] = {
-            "index": sel.index,
-            "score": float(sel.scores[sel.index]),
-            "mask_size": sel.mask_size,
-            "fell_back": sel.fell_back,
-            "position": [float(x) for x in np.asarray(all_cams[views + sel.index].position)],
-        }
-    results = {
-        "scene": scene_name,
-        "gaussians": g.num_active(),
-        "obstacle_gaussians": int(np.asarray(obstacles).sum()),
-        "eps": eps,
-        "beta1": beta1,
-        "beta2": beta2,
-        "waypoints": path.tolist(),
-        "alpha": np.asarray(alpha, float).tolist(),
-        "closest": np.asarray(index).tolist(),
-        "r_mask": np.asarray(radius, float).tolist(),
-        "masked": masked,
-        "d_hat": np.asarray(d_hat, float).tolist(),
-        "w2": np.asarray(w2, float).tolist(),
-        "w2_mean": float(w2_mean),
-        "w2_joint": float(w2_joint),
-        "candidates": candidates,
-        "policies": picks,
-    }
-    return {"scene": scene, "frames": frames, "gaussians": g, "results": results}
-
-
-def _write_outputs(out_dir: str, demo: dict) -> None:
-    """Frames, the map as PLY and the results as JSON, into a new directory (written whole or not at all)."""
-    from .frames import write_frames
-    from .ply import save_ply
-
-    target = Path(out_dir)
-    if target.exists() and any(target.iterdir()):
-        raise ValueError(f"--out {target}: directory exists and is not empty")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".raem-demo-", dir=target.parent))
-    write_frames(tmp / "frames", demo["frames"])
-    save_ply(tmp / "map.ply", demo["gaussians"])
-    (tmp / "results.json").write_text(json.dumps(demo["results"], indent=1))
-    if target.exists():
-        target.rmdir()
-    os.replace(tmp, target)
+DEMO_POLICIES = ("fisherrf", "raem_fisherrf")
 
 
 def _demo(args: argparse.Namespace) -> int:
     if args.toy:
         return _toy_demo(args)
-    demo = scene_demo(
-        args.scene, views=args.views, candidates=args.candidates, size=args.size,
-        eps=args.eps, beta1=args.beta1, beta2=args.beta2, seed=args.seed,
-    )
-    r = demo["results"]
-    print(
-        f"raem demo: scene {r['scene']!r}, map of {r['gaussians']} Gaussians from {args.views} RGB-D views "
-        f"({r['obstacle_gaussians']} obstacles above the floor), eps = {r['eps']}, beta1 = {r['beta1']}, beta2 = {r['beta2']}"
-    )
-    print(f"{'k':>3} {'x':>6} {'y':>6} {'z':>6} {'alpha_k [m]':>12} {'closest':>8} {'r_mask [m]':>11} {'masked':>7} {'d_hat [m]':>10} {'W2 [m]':>8}")
-    for k, p in enumerate(r["waypoints"]):
-        print(
-            f"{k:>3} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f} {r['alpha'][k]:12.4f} {r['closest'][k]:>8d} "
-            f"{r['r_mask'][k]:11.4f} {r['masked'][k]:>7d} {r['d_hat'][k]:10.4f} {r['w2'][k]:8.4f}"
-        )
-    print(f"mean W2 = {r['w2_mean']:.4f} m, joint W2 = {r['w2_joint']:.4f} m")
-    print(f"next-best view among {r['candidates']} candidates:")
-    for name, pick in r["policies"].items():
-        note = " (empty mask: fell back to the unmasked score)" if pick["fell_back"] else ""
-        pos = ", ".join(f"{x:.2f}" for x in pick["position"])
-        print(f"  {name:<14} candidate {pick['index']:>3} at ({pos}), score {pick['score']:.4g}, mask {pick['mask_size']}{note}")
+    from .experiment import run_experiment
+
+    if not QUICK_CONFIG.is_file():
+        raise ValueError(f"the demo's config is missing: {QUICK_CONFIG} (run from a checkout of raem_jax)")
     if args.out:
-        _write_outputs(args.out, demo)
-        print(f"wrote {args.out}")
+        out = Path(args.out)
+        _check_out(out)
+        if out.is_dir() and any(out.iterdir()) and not (out / DEMO_POLICIES[0] / "config.toml").is_file():
+            raise ValueError(f"--out {out}: directory exists and is not empty (and holds no earlier demo); choose another")
+    else:
+        out = Path(tempfile.mkdtemp(prefix="raem-demo-"))
+    configs = {name: _load(str(QUICK_CONFIG), [f'policy.name="{name}"', *(args.set or [])]) for name in DEMO_POLICIES}
+    base = configs[DEMO_POLICIES[0]]
+    print(
+        f"raem demo: the quick protocol ({QUICK_CONFIG.name}) on scene {base.scene.name!r}: "
+        f"{base.capture.width} x {base.capture.height} views, 1 initial + {base.protocol.stage1_views} stage-1 "
+        f"+ {base.protocol.stage2_views} stage-2 views, {base.protocol.stage1_candidates} candidates per step, "
+        f"{base.mapping.iterations} mapping iterations per view"
+    )
+    beta1 = configs["raem_fisherrf"].policy.beta1
+    if beta1 != PAPER_BETA1:
+        print(
+            f"note: beta1 = {beta1} (the paper's is {PAPER_BETA1}); with 0.2 a ball holds a Gaussian only where "
+            f"alpha_k < about 0.17 m (SPEC 7), which a map fitted from so few small views rarely reaches, so the "
+            f"mask would be empty and RaEM would fall back to FisherRF."
+        )
+    metrics, dirs = {}, {}
+    for name in DEMO_POLICIES:
+        dirs[name] = out / name
+        bar = Progress(label=f"{name}")
+        try:
+            stage1 = dirs[DEMO_POLICIES[0]] if name != DEMO_POLICIES[0] else None
+            metrics[name] = run_experiment(configs[name], dirs[name], force=True, stage1_from=stage1, progress=bar).metrics
+        finally:
+            bar.close()
+    m0 = metrics[DEMO_POLICIES[0]]
+    print(f"W2 per waypoint [m] after all {m0['views']} views (stage 2 of raem_fisherrf started from fisherrf's stage 1):")
+    _print_w2_table(metrics, m0["d_hat"])
+    mr = metrics["raem_fisherrf"]
+    print("RaEM mask M(p) at each stage-2 step of raem_fisherrf:")
+    stage2_steps = list(range(base.protocol.stage1_views + 1, base.protocol.num_steps))
+    for step, size in zip(stage2_steps, mr["mask_sizes_stage2"]):
+        note = "  (empty: fell back to the unmasked FisherRF score)" if step in mr["mask_empty_steps"] else ""
+        print(f"  step {step}: {size} Gaussians{note}")
+    for name in DEMO_POLICIES:
+        print(f"run directory ({name}): {dirs[name]}")
     return 0
+
+
+# ------------------------------------------------------------------------------------ raem risk
+def _risk(args: argparse.Namespace) -> int:
+    from .ply import load_ply
+    from .scenes.load import load_path, up_rotation
+
+    if not 0 < args.eps < 1:
+        raise ValueError(f"--eps must lie in (0, 1), got {args.eps}")
+    if not (np.isfinite(args.scale) and args.scale > 0):
+        raise ValueError(f"--scale must be positive, got {args.scale}")
+    if not args.beta1 > 0 or not args.beta2 >= 0:
+        raise ValueError(f"--beta1 must be positive and --beta2 non-negative, got {args.beta1}, {args.beta2}")
+    rot = up_rotation(args.up)
+    waypoints = load_path(args.path, scale=args.scale, up=args.up)
+    g = load_ply(args.map)
+    t = args.scale * rot  # the map's frame and units to world meters, z up (as the path)
+    means = np.asarray(g.means, np.float64) @ t.T
+    if g.is_anisotropic:
+        spread = t @ np.asarray(g.covariances(), np.float64) @ t.T
+        kind = "anisotropic covariances"
+    else:
+        spread = args.scale * np.asarray(g.sigmas, np.float64)
+        kind = "isotropic"
+    obstacles = obstacle_mask(means, args.floor_height, margin=args.floor_margin)
+    if args.min_opacity > 0:
+        obstacles = obstacles & (np.asarray(g.opacities) >= args.min_opacity)
+    rows, union = _risk_table(waypoints, means, spread, obstacles, args.eps, args.beta1, args.beta2)
+    floor = "no floor rule" if args.floor_height is None else f"floor at {args.floor_height} m + {args.floor_margin} m left out"
+    print(
+        f"raem risk: {args.map}: {g.capacity} Gaussians ({kind}), {int(np.sum(obstacles))} obstacles ({floor}); "
+        f"{len(waypoints)} waypoints from {args.path}; eps = {args.eps}, beta1 = {args.beta1}, beta2 = {args.beta2}"
+    )
+    _print_risk_rows(rows)
+    print(f"masked environment M(p): {union} of {int(np.sum(obstacles))} obstacle Gaussians")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ parser
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raem", description="Risk-aware active view acquisition (RaEM + FisherRF) on Gaussian maps.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="the main job on the embedded default scene (risk table, next-best view)")
+    parser.add_argument("--version", action="version", version=f"raem {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk}")
+
+    run = sub.add_parser("run", help="run the staged experiment of a config (SPEC 9) into a run directory",
+                         description="Run the staged risk-aware NBV experiment of CONFIG into a run directory; "
+                         "a rerun on the same directory resumes after the last finished step.")
+    run.add_argument("config", metavar="CONFIG", help="experiment config (TOML), e.g. experiments/configs/cpu.toml")
+    run.add_argument("--out", metavar="DIR", help="run directory (default runs/<config name>)")
+    run.add_argument("--set", metavar="KEY=VALUE", action="append", help="override a config key, e.g. --set policy.name=fisherrf (repeatable)")
+    run.add_argument("--force", action="store_true", help="start afresh when DIR holds a run of another config")
+    run.add_argument("--stage1-from", metavar="DIR", help="start from the finished stage 1 of this run directory (same stage-1 config)")
+    run.set_defaults(func=_run)
+
+    demo = sub.add_parser("demo", help="the main job: FisherRF vs RaEM-FisherRF on the default scene (quick protocol)",
+                          description="Run the quick protocol on the default scene for fisherrf and raem_fisherrf "
+                          "and print the W2 table and the RaEM mask sizes.")
+    demo.add_argument("--out", metavar="DIR", help="write the two run directories here (default: a fresh temporary folder)")
+    demo.add_argument("--set", metavar="KEY=VALUE", action="append", help="override a key of the quick config (repeatable)")
     demo.add_argument("--toy", action="store_true", help="only the risk table, on a few dozen hand-placed Gaussians")
-    demo.add_argument("--scene", default="default", help="procedural scene name (default 'default')")
-    demo.add_argument("--views", type=int, default=3, help="captured RGB-D views the map starts from (default 3)")
-    demo.add_argument("--candidates", type=int, default=32, help="candidate views to score (default 32)")
-    demo.add_argument("--size", type=int, default=128, help="image side in pixels (default 128)")
-    demo.add_argument("--out", help="write frames, map.ply and results.json into this new directory")
-    demo.add_argument("--eps", type=float, default=0.1, help="AV@R confidence level in (0, 1) (default 0.1)")
-    demo.add_argument("--beta1", type=float, default=0.2, help="masking radius scale beta_1 (default 0.2)")
-    demo.add_argument("--beta2", type=float, default=1.0, help="masking radius decay beta_2 (default 1.0)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the candidate poses / built-in toy scene (default 0)")
+    demo.add_argument("--eps", type=_finite_float, default=0.1, help="(--toy) AV@R confidence level in (0, 1) (default 0.1)")
+    demo.add_argument("--beta1", type=_finite_float, default=0.2, help="(--toy) masking radius scale beta_1 (default 0.2)")
+    demo.add_argument("--beta2", type=_finite_float, default=1.0, help="(--toy) masking radius decay beta_2 (default 1.0)")
+    demo.add_argument("--seed", type=int, default=0, help="(--toy) seed of the built-in toy scene (default 0)")
     demo.set_defaults(func=_demo)
+
+    risk = sub.add_parser("risk", help="the risk table of a 3DGS PLY along a path",
+                          description="Per-waypoint risk (alpha_k, the AV@R-closest Gaussian, r_mask, the masked count) "
+                          "of a 3DGS PLY map made by any tool, along the waypoints of a CSV or JSON path file.")
+    risk.add_argument("map", metavar="MAP.ply", help="a 3DGS PLY (the reference layout; anisotropic covariances are used)")
+    risk.add_argument("--path", required=True, metavar="PATH.csv", help="waypoints (CSV x,y,z per line, or JSON), in the map's frame")
+    risk.add_argument("--eps", type=_finite_float, default=0.1, help="AV@R confidence level in (0, 1) (default 0.1)")
+    risk.add_argument("--beta1", type=_finite_float, default=0.2, help="masking radius scale beta_1 (default 0.2)")
+    risk.add_argument("--beta2", type=_finite_float, default=1.0, help="masking radius decay beta_2 (default 1.0)")
+    risk.add_argument("--up", default="z", help="the map's up axis: x, y, z, -x, -y, -z (default z)")
+    risk.add_argument("--scale", type=_finite_float, default=1.0, help="map and path units to meters (default 1)")
+    risk.add_argument("--floor-height", type=_finite_float, default=None, help="world floor height in meters: Gaussians at or below it + margin are not obstacles (default: no floor rule)")
+    risk.add_argument("--floor-margin", type=_finite_float, default=0.05, help="floor margin in meters (default 0.05)")
+    risk.add_argument("--min-opacity", type=_finite_float, default=0.0, help="minimum opacity of an obstacle Gaussian (default 0: off)")
+    risk.set_defaults(func=_risk)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``raem`` console script."""
+    """Entry point of the ``raem`` console script; returns the exit status.
+
+    Arguments:
+        argv: the arguments (default ``sys.argv[1:]``).
+
+    Returns:
+        0 on success, 2 for bad input (one line on stderr), 130 when interrupted.
+    """
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as e:
+    except KeyboardInterrupt:
+        print("raem: interrupted; rerun the same command to resume after the last finished step", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as e:
         print(f"raem: error: {e}", file=sys.stderr)
         return 2
 

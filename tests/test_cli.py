@@ -1,13 +1,27 @@
-"""The raem console script: `raem demo` on the default scene and `raem demo --toy`."""
+"""The raem console script: demo, run, risk, --help / --version, and one-line errors."""
 
+import io
 import json
+import math
+import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from raem_jax import cli, load_ply, read_frames, risk
-from raem_jax.groundtruth import surface_distance
-from raem_jax.scenes import procedural
+import _mapper_adapter
+
+_mapper_adapter.install()
+
+from raem_jax import cli, risk  # noqa: E402
+from raem_jax.experiment import protocol  # noqa: E402
+from raem_jax.scenes.load import up_rotation  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = ROOT / "experiments" / "configs" / "quick.toml"
+TINY = ["--set", "protocol.stage1_views=1", "--set", "protocol.stage2_views=0", "--set", "protocol.stage1_candidates=4"]
 
 
 def _rows(out: str):
@@ -16,7 +30,8 @@ def _rows(out: str):
     return [line.split() for line in lines[start + 1 : start + 11]], lines
 
 
-def test_demo_prints_per_waypoint_table(capsys):
+# ------------------------------------------------------------------------------------ demo
+def test_toy_demo_prints_per_waypoint_table(capsys):
     assert cli.main(["demo", "--toy"]) == 0
     rows, lines = _rows(capsys.readouterr().out)
     assert len(rows) == 10 and [int(r[0]) for r in rows] == list(range(10))
@@ -27,47 +42,194 @@ def test_demo_prints_per_waypoint_table(capsys):
     np.testing.assert_allclose([float(r[4]) for r in rows], np.asarray(alpha), atol=1e-4)
     assert [int(r[5]) for r in rows] == [int(i) for i in index]
     np.testing.assert_allclose([float(r[6]) for r in rows], radius, atol=1e-4)
-    # the masked count is the brute-force ball count over obstacle Gaussians
     means = np.asarray(g.means, np.float64)
     d = np.linalg.norm(means[None] - np.asarray(wp, np.float64)[:, None], axis=-1)
     counts = ((d <= radius[:, None]) & np.asarray(obst)[None]).sum(1)
     assert [int(r[7]) for r in rows] == counts.tolist()
     assert counts.sum() > 0, "the demo path must have safety-critical waypoints"
-    assert np.all(np.asarray(obst)[np.asarray(index)]), "the floor is never the closest obstacle"
     assert "masked environment" in lines[-1]
 
 
-def test_demo_options_and_errors(capsys):
-    assert cli.main(["demo", "--toy", "--beta1", "3", "--eps", "0.05"]) == 0
-    rows, _ = _rows(capsys.readouterr().out)
-    assert sum(int(r[7]) for r in rows) > 10
-    assert cli.main(["demo", "--toy", "--eps", "1.5"]) == 2
-    assert "eps" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli.main([])
+def test_demo_quick_protocol(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    lines = text.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.split()[:2] == ["k", "d_hat"])
+    assert "W2 fisherrf" in lines[head] and "W2 raem_fisherrf" in lines[head]
+    metrics = {p: json.loads((out / p / "metrics.json").read_text()) for p in ("fisherrf", "raem_fisherrf")}
+    rows = [line.split() for line in lines[head + 1 : head + 11]]
+    for k, row in enumerate(rows):
+        assert float(row[2]) == pytest.approx(metrics["fisherrf"]["w2_per_waypoint"][k], abs=1e-4)
+        assert float(row[3]) == pytest.approx(metrics["raem_fisherrf"]["w2_per_waypoint"][k], abs=1e-4)
+    mean = lines[head + 11].split()
+    assert mean[0] == "mean" and float(mean[2]) == pytest.approx(metrics["raem_fisherrf"]["w2_mean"], abs=1e-4)
+    # RaEM acts: a non-empty mask at every stage-2 step, and the departure from beta1 = 0.2 is stated
+    sizes = metrics["raem_fisherrf"]["mask_sizes_stage2"]
+    assert sizes and all(s > 0 for s in sizes)
+    for s in sizes:
+        assert f": {s} Gaussians" in text
+    assert "beta1 = 1.0 (the paper's is 0.2)" in text
+    assert f"run directory (raem_fisherrf): {out / 'raem_fisherrf'}" in text
+    # both runs share stage 1 (the same captured views), then differ in their policy
+    f_steps = [json.loads(x) for x in (out / "fisherrf" / "steps.jsonl").read_text().splitlines()]
+    r_steps = [json.loads(x) for x in (out / "raem_fisherrf" / "steps.jsonl").read_text().splitlines()]
+    assert [s["choice"] for s in f_steps[:3]] == [s.get("choice") for s in r_steps[:3]]
+    assert {s["policy"] for s in r_steps if s["stage"] == 2} == {"raem_fisherrf"}
+    # an existing non-empty folder that is not a demo is refused before any work
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "x").write_text("x")
+    assert cli.main(["demo", "--out", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not empty" in err
 
 
-def test_scene_demo_writes_consistent_results(tmp_path, capsys):
+# ------------------------------------------------------------------------------------ run
+def test_run_writes_a_run_directory_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["demo", "--size", "48", "--views", "2", "--candidates", "4", "--beta1", "3", "--out", str(out)]
+    assert cli.main(["run", str(QUICK), "--out", str(out), *TINY]) == 0
+    captured = capsys.readouterr()
+    assert f"run directory: {out}" in captured.out and "W2 raem_fisherrf" in captured.out
+    # stderr is not a terminal here: the progress is plain lines, one per phase
+    assert "\r" not in captured.err and "step 1/2: stage 1: score 4 candidates (fisherrf)" in captured.err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 2
+    # the same command again resumes a finished run; another config is refused unless --force
+    assert cli.main(["run", str(QUICK), "--out", str(out), *TINY]) == 0
+    capsys.readouterr()
+    assert cli.main(["run", str(QUICK), "--out", str(out), *TINY, "--set", "seed=2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("raem: error:") and "--force" in err and err.count("\n") == 1
+    assert cli.main(["run", str(QUICK), "--out", str(out), *TINY, "--set", "seed=2", "--force"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["seed"] == 2
+
+
+def test_progress_bar_on_a_terminal():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        bar = cli.Progress(stream, label="x")
+        bar(1, 4, "fit")
+        bar(2, 4, "score")
+        bar.close()
+    assert tty.getvalue().count("\r") == 2 and "[############------------] step 2/4 score" in tty.getvalue()
+    assert pipe.getvalue().splitlines()[0].startswith("x: step 1/4: fit") and "\r" not in pipe.getvalue()
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["run", "missing.toml"], "config file not found: missing.toml"),
+        (["run", "{quick}", "--set", "protocol.stage1_view=3"], "unknown key 'stage1_view'"),
+        (["run", "{quick}", "--set", "protocol.stage1_views=-1"], "stage1_views must be >= 0"),
+        (["run", "{quick}", "--set", "capture.width=abc"], "capture.width: expected an integer"),
+        (["run", "{quick}", "--set", "policy.name=fisher"], "unknown policy 'fisher'"),
+        (["run", "{quick}", "--set", "nokey"], "expected key=value"),
+        (["run", "{quick}", "--out", "{file}"], "not a directory"),
+        (["run", "{quick}", "--out", "{tmp}/o", "--stage1-from", "{tmp}/nothing"], "not a run directory"),
+        (["risk", "{tmp}/missing.ply", "--path", "{tmp}/nopath.csv"], "path file not found"),
+        (["risk", "{tmp}/missing.ply", "--path", "{csv}"], "no such file"),
+        (["risk", "{file}", "--path", "{csv}", "--eps", "2"], "--eps must lie in"),
+        (["risk", "{file}", "--path", "{csv}", "--up", "q"], "up must be one of"),
+    ],
+)
+def test_errors_are_one_line_before_any_work(args, match, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(protocol, "build_scene", lambda c: pytest.fail("work started before the checks"))
+    (tmp_path / "file").write_text("not a directory")
+    (tmp_path / "p.csv").write_text("0,0,0.3\n1,0,0.3\n")
+    subs = {"{quick}": str(QUICK), "{file}": str(tmp_path / "file"), "{tmp}": str(tmp_path), "{csv}": str(tmp_path / "p.csv")}
+    filled = []
+    for a in args:
+        for k, v in subs.items():
+            a = a.replace(k, v)
+        filled.append(a)
+    assert cli.main(filled) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("raem: error:") and err.count("\n") == 1, err
+    assert match in err
+
+
+def test_help_and_version():
+    for cmd in ([], ["run"], ["demo"], ["risk"]):
+        p = subprocess.run([sys.executable, "-m", "raem_jax.cli", *cmd, "--help"], capture_output=True, text=True, cwd=ROOT)
+        assert p.returncode == 0 and "usage: raem" in p.stdout, p.stderr
+    p = subprocess.run([sys.executable, "-m", "raem_jax.cli", "--version"], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0 and p.stdout.startswith("raem ")
+    p = subprocess.run([sys.executable, "-m", "raem_jax.cli", "run"], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "CONFIG" in p.stderr
+
+
+# ------------------------------------------------------------------------------------ risk
+def _write_reference_ply(path: Path, means, log_scales, quats, logit_opacity, rgb) -> None:
+    """A binary little-endian 3DGS PLY in the reference trainer's layout, by hand (SH degree 1)."""
+    n = len(means)
+    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    names += [f"f_rest_{i}" for i in range(9)]
+    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
+    header += "".join(f"property float {p}\n" for p in names) + "end_header\n"
+    f_dc = (np.asarray(rgb) - 0.5) / 0.28209479177387814
+    rows = np.column_stack([means, np.zeros((n, 3)), f_dc, np.zeros((n, 9)), logit_opacity, log_scales, quats])
+    path.write_bytes(header.encode() + b"".join(struct.pack("<%df" % len(names), *r) for r in rows.astype(np.float32)))
+
+
+def _quat_rotmat(q):
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def test_risk_on_a_reference_layout_ply(tmp_path, capsys):
+    """`raem risk` on an anisotropic y-up map in centimeters equals a brute-force AV@R in world meters."""
+    rng = np.random.default_rng(3)
+    n = 60
+    scale = 0.01  # the file is in centimeters
+    # world (z up, meters) positions, written in the file's frame (y up, centimeters)
+    world = np.column_stack([rng.uniform(0, 4, n), rng.uniform(-1, 1, n), rng.uniform(0, 1.5, n)])
+    world[:8, 2] = 0.0  # floor Gaussians
+    rot = up_rotation("y")  # file -> world rotation
+    file_means = (world @ rot) / scale
+    log_scales = np.log(rng.uniform(0.01, 0.08, (n, 3)) / scale)
+    quats = rng.normal(size=(n, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    ply = tmp_path / "map.ply"
+    _write_reference_ply(ply, file_means, log_scales, quats, rng.normal(size=n), rng.uniform(0, 1, (n, 3)))
+    path_world = np.column_stack([np.linspace(0.2, 3.8, 10), np.zeros(10), np.full(10, 0.3)])
+    csv = tmp_path / "path.csv"
+    csv.write_text("# x,y,z in the map's frame\n" + "\n".join(",".join(f"{v:.9g}" for v in p) for p in (path_world @ rot) / scale))
+    args = ["risk", str(ply), "--path", str(csv), "--up", "y", "--scale", str(scale), "--floor-height", "0", "--beta1", "2"]
     assert cli.main(args) == 0
     text = capsys.readouterr().out
-    assert "next-best view among 4 candidates" in text and "raem_fisherrf" in text
-    r = json.loads((out / "results.json").read_text())
-    frames = read_frames(out / "frames")
-    assert len(frames) == 2 and frames[0].depth.shape == (48, 48)
-    # the saved map reproduces the risk table, and d_hat is the exact clearance
-    g = load_ply(out / "map.ply")
-    scene = procedural("default")
-    obst = risk.obstacle_mask(g, scene.floor_height)
-    alpha, index = risk.path_risk(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
-    np.testing.assert_allclose(r["alpha"], np.asarray(alpha), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(r["d_hat"], surface_distance(scene, scene.path), atol=1e-9)
-    assert r["gaussians"] == g.capacity
-    picks = r["policies"]
-    assert set(picks) == {"fisherrf", "raem_fisherrf", "random"}
-    assert all(0 <= p["index"] < 4 for p in picks.values())
-    assert picks["raem_fisherrf"]["mask_size"] > 0 and not picks["raem_fisherrf"]["fell_back"]
-    # an existing, non-empty output directory is refused, not overwritten
-    assert cli.main(args) == 2
-    assert "not empty" in capsys.readouterr().err
+    rows, lines = _rows(text)
+    assert "anisotropic covariances" in lines[0]
+    # reference: the float32 file values, transformed to world meters, brute-force AV@R (SPEC 6)
+    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    m = f32(file_means) @ rot.T * scale
+    covs = np.stack([(_quat_rotmat(q) * np.exp(2 * s)) @ _quat_rotmat(q).T for q, s in zip(f32(quats), f32(log_scales))])
+    covs = np.einsum("ij,njk,lk->nil", rot, covs, rot) * scale**2
+    wp = np.asarray(path_world @ rot / scale, np.float64) @ rot.T * scale
+    obst = m[:, 2] > 0.05
+    from scipy.special import erfinv
+
+    iota = erfinv(2 * 0.1 - 1)
+    kappa = 1 / (math.sqrt(2 * math.pi) * 0.1 * math.exp(iota**2))
+    for k, row in enumerate(rows):
+        diff = m - wp[k]
+        dist = np.linalg.norm(diff, axis=1)
+        u = diff / dist[:, None]
+        var = np.einsum("ni,nij,nj->n", u, covs, u)
+        av = np.where(obst, dist - kappa * np.sqrt(var), np.inf)
+        i = int(np.argmin(av))
+        assert float(row[4]) == pytest.approx(av[i], abs=2e-4)
+        assert int(row[5]) == i
+        r = 2 * math.exp(-av[i])
+        assert float(row[6]) == pytest.approx(r, abs=2e-4)
+        assert int(row[7]) == int(((dist <= r) & obst).sum())
+    assert f"{int(obst.sum())} obstacles" in lines[0]

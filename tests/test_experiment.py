@@ -1,0 +1,316 @@
+"""The staged experiment (SPEC 9, 11): end to end on the quick config, resume, stage-1 reuse, config errors."""
+
+import dataclasses
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _mapper_adapter
+
+_mapper_adapter.install()
+
+from raem_jax import load_ply, metrics, read_frames, risk  # noqa: E402
+from raem_jax.config import ConfigError, dump_config  # noqa: E402
+from raem_jax.experiment import (  # noqa: E402
+    ExperimentConfig,
+    RunDirError,
+    load_experiment_config,
+    run_experiment,
+    stage1_key,
+)
+from raem_jax.experiment import protocol  # noqa: E402
+from raem_jax.groundtruth import surface_distance  # noqa: E402
+from raem_jax.scenes import procedural  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+QUICK = CONFIGS / "quick.toml"
+#: A one-selection protocol at the quick config's resolution (shares its compiled functions).
+TINY = ["protocol.stage1_views=1", "protocol.stage2_views=0", "protocol.stage1_candidates=4"]
+#: One view per stage, at the quick config's resolution: the resume and stage-1 reuse tests.
+SMALL = ["protocol.stage1_views=1", "protocol.stage2_views=1", "protocol.stage1_candidates=4", "protocol.stage2_candidates=4"]
+
+
+class Interrupt(Exception):
+    """Raised by a progress callback to stop a run in the middle of a phase."""
+
+
+def _stop_at(step: int, phase: str):
+    def progress(s, total, p):
+        if s == step and phase in p:
+            raise Interrupt(f"stopped at step {s}: {p}")
+
+    return progress
+
+
+def _strip(x):
+    """Records and metrics without what legitimately differs between runs (wall times, provenance)."""
+    if isinstance(x, dict):
+        return {k: _strip(v) for k, v in x.items() if k not in ("wall_s", "reused_from")}
+    if isinstance(x, (list, tuple)):
+        return [_strip(v) for v in x]
+    return x
+
+
+def _read(out: Path):
+    steps = [json.loads(line) for line in (out / "steps.jsonl").read_text().splitlines()]
+    return steps, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick") / "run"
+    config = load_experiment_config(QUICK)
+    return config, out, run_experiment(config, out)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("small") / "run"
+    config = load_experiment_config(QUICK, SMALL)
+    return config, out, run_experiment(config, out)
+
+
+# ------------------------------------------------------------------------------------ end to end
+def test_quick_run_outputs(quick_run):
+    config, out, res = quick_run
+    prot = config.protocol
+    for name in ("config.toml", "map.ply", "steps.jsonl", "metrics.json", "frames/frames.json",
+                 "plots/risk.png", "plots/environment.png", "plots/w2_steps.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert load_experiment_config(out / "config.toml") == config
+    steps, m = _read(out)
+    assert len(steps) == prot.num_steps == 1 + prot.stage1_views + prot.stage2_views
+    assert [s["stage"] for s in steps] == [0] + [1] * prot.stage1_views + [2] * prot.stage2_views
+    assert [s["policy"] for s in steps[1:]] == ["fisherrf"] * prot.stage1_views + ["raem_fisherrf"] * prot.stage2_views
+    frames = read_frames(out / "frames")
+    assert len(frames) == prot.num_steps and frames[0].depth.shape == (config.capture.height, config.capture.width)
+    for s in steps[1:]:
+        n_cand = prot.stage1_candidates if s["stage"] == 1 else prot.stage2_candidates
+        assert len(s["scores"]) == n_cand == len(s["candidates"]["w2c"])
+        assert s["choice"] == int(np.argmax(s["scores"]))
+        # the chosen pose is the candidate at the choice, and it is the captured frame's camera
+        np.testing.assert_array_equal(s["chosen_poses"][0]["w2c"], s["candidates"]["w2c"][s["choice"]])
+        np.testing.assert_allclose(frames[s["step"]].camera.w2c, s["candidates"]["w2c"][s["choice"]], atol=1e-12)
+        assert (out / "plots" / "uncertainty" / f"step_{s['step']:03d}.png").is_file()
+        assert set(s["wall_s"]) >= {"sample", "score", "capture", "fit", "evaluate", "total"}
+        assert s["mapping"][0]["view"] == s["step"]
+        assert len(s["mapping"][0]["losses"]) == config.mapping.iterations
+    stage2 = [s for s in steps if s["stage"] == 2]
+    # the quick config's RaEM mask is non-empty at every stage-2 step on the default scene
+    assert all(s["mask_size"] > 0 and not s["mask_empty"] and s["fallback"] is None for s in stage2)
+    assert m["mask_sizes_stage2"] == [s["mask_size"] for s in stage2]
+    assert m["mask_empty_steps"] == [] and m["views"] == prot.num_steps
+    assert all(math.isfinite(x) for x in m["w2_per_waypoint"]) and math.isfinite(m["w2_joint"])
+    assert 0 < m["coverage"] <= 1 and m["num_gaussians"] > 0
+    assert res.metrics == m
+
+
+def test_quick_run_metrics_recomputed_from_map_and_scene(quick_run):
+    config, out, _ = quick_run
+    _, m = _read(out)
+    scene = procedural("default")
+    g = load_ply(out / "map.ply")
+    d_hat = surface_distance(scene, scene.path)
+    np.testing.assert_allclose(m["d_hat"], d_hat, atol=1e-12)
+    obst = risk.obstacle_mask(g, scene.floor_height)
+    alpha, index = risk.path_risk(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
+    mu, sigma = metrics.closest_distance(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
+    # independent W2 of two normals, per waypoint (map.ply is float32: compare to its rounding)
+    w2 = np.hypot(np.asarray(mu, float) - d_hat, np.asarray(sigma, float) - 1e-3)
+    np.testing.assert_allclose(m["w2_per_waypoint"], w2, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(m["w2_mean"], w2.mean(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(m["w2_joint"], math.hypot(np.linalg.norm(np.asarray(mu) - d_hat), np.linalg.norm(np.asarray(sigma) - 1e-3)), rtol=1e-4)
+    np.testing.assert_allclose(m["alpha"], np.asarray(alpha), rtol=1e-4, atol=1e-5)
+    assert m["num_gaussians"] == g.capacity
+
+
+def test_quick_run_mask_size_is_the_ball_count(quick_run):
+    """The first stage-2 mask size is a brute-force ball count on the saved stage-1 map."""
+    from raem_jax.mapping import Mapper
+
+    config, out, _ = quick_run
+    steps, _ = _read(out)
+    first = steps[config.protocol.stage1_views + 1]
+    assert first["stage"] == 2
+    g = Mapper.restore(out / "state" / "stage1.mapper").gaussians  # the map this selection saw
+    scene = procedural("default")
+    obst = np.asarray(risk.obstacle_mask(g, scene.floor_height))
+    alpha, _ = risk.path_risk(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
+    r = config.policy.beta1 * np.exp(-config.policy.beta2 * np.asarray(alpha, float))
+    d = np.linalg.norm(np.asarray(g.means, float)[None] - scene.path[:, None], axis=-1)
+    brute = int((np.any(d <= r[:, None], axis=0) & obst).sum())
+    assert first["mask_size"] == brute > 0
+
+
+# ------------------------------------------------------------------------------------ resume
+def test_resume_after_interruptions_in_stage1_and_stage2(small_run, tmp_path):
+    config, full_out, _ = small_run
+    out = tmp_path / "run"
+    s1 = 1  # a stage-1 step, in the middle of its fit
+    s2 = 2  # a stage-2 step, in the middle of its scoring
+    assert config.protocol.stage1_views == 1 and config.protocol.stage2_views == 1
+    with pytest.raises(Interrupt):
+        run_experiment(config, out, progress=_stop_at(s1, "fit"))
+    assert len(_read_steps(out)) == s1
+    with pytest.raises(Interrupt):
+        run_experiment(config, out, progress=_stop_at(s2, "score"))
+    assert len(_read_steps(out)) == s2
+    assert not (out / "metrics.json").exists()
+    run_experiment(config, out)
+    steps, m = _read(out)
+    full_steps, full_m = _read(full_out)
+    assert _strip(steps) == _strip(full_steps)  # bitwise: the JSON floats round-trip exactly
+    assert _strip(m) == _strip(full_m)
+    # a rerun of a finished run changes nothing but wall times
+    run_experiment(config, out)
+    assert _strip(_read(out)) == _strip((full_steps, full_m))
+
+
+def _read_steps(out):
+    p = out / "steps.jsonl"
+    return p.read_text().splitlines() if p.is_file() else []
+
+
+def test_stage2_from_a_saved_stage1_equals_a_full_run(small_run, tmp_path):
+    config, full_out, _ = small_run
+    # a FisherRF run that stops after stage 1 shares the stage-1 key of the RaEM run
+    src_cfg = load_experiment_config(QUICK, [*SMALL, 'policy.name="fisherrf"', "protocol.stage2_views=0"])
+    assert stage1_key(src_cfg) == stage1_key(config)
+    run_experiment(src_cfg, tmp_path / "fisherrf")
+    res = run_experiment(config, tmp_path / "raem", stage1_from=tmp_path / "fisherrf")
+    steps, m = _read(tmp_path / "raem")
+    full_steps, full_m = _read(full_out)
+    assert _strip(steps) == _strip(full_steps) and _strip(m) == _strip(full_m)
+    assert all("reused_from" in s for s in steps[: config.protocol.stage1_views + 1])
+    assert res.metrics["policy"] == "raem_fisherrf"
+    # a source of another stage 1 is refused
+    other = load_experiment_config(QUICK, [*SMALL, "seed=1"])
+    with pytest.raises(RunDirError, match="stage 1 differs"):
+        run_experiment(other, tmp_path / "other", stage1_from=tmp_path / "fisherrf")
+
+
+# ------------------------------------------------------------------------------------ run directories
+def test_changed_config_refused_unless_force(tmp_path, monkeypatch):
+    cfg = load_experiment_config(QUICK, TINY)
+    out = tmp_path / "run"
+    run_experiment(cfg, out)
+    other = dataclasses.replace(cfg, seed=3)
+    calls = []
+    real = protocol.build_scene
+    monkeypatch.setattr(protocol, "build_scene", lambda c: calls.append(1) or real(c))
+    with pytest.raises(RunDirError, match="different config.*--force"):
+        run_experiment(other, out)
+    assert calls == [], "the output folder is checked before any work"
+    assert (out / "config.toml").read_text() == dump_config(cfg)
+    run_experiment(other, out, force=True)
+    assert (out / "config.toml").read_text() == dump_config(other)
+    assert _read(out)[1]["seed"] == 3
+    # a non-empty folder that holds no run is never touched
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(RunDirError, match="not empty"):
+        run_experiment(cfg, tmp_path / "mine", force=True)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
+def test_determinism(tmp_path):
+    cfg = load_experiment_config(QUICK, TINY)
+    a = run_experiment(cfg, tmp_path / "a")
+    b = run_experiment(cfg, tmp_path / "b")
+    assert _strip(list(a.steps)) == _strip(list(b.steps)) and _strip(a.metrics) == _strip(b.metrics)
+    c = run_experiment(dataclasses.replace(cfg, seed=1), tmp_path / "c")
+    assert c.steps[1]["candidates"]["w2c"] != a.steps[1]["candidates"]["w2c"]
+
+
+def test_atomic_writes_leave_no_temporary_files(quick_run):
+    _, out, _ = quick_run
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+
+
+# ------------------------------------------------------------------------------------ configs
+def test_shipped_configs_load():
+    paper = load_experiment_config(CONFIGS / "paper.toml")
+    assert (paper.capture.width, paper.capture.height) == (256, 256)
+    p = paper.protocol
+    assert (p.stage1_views, p.stage2_views, p.stage1_candidates, p.stage2_candidates) == (5, 5, 250, 250)
+    assert (p.stage1_radius, p.stage2_radius, p.clearance, p.heights) == (2.0, 2.0, 0.2, (0.5, 2.0))
+    assert paper.mapping.iterations == 60 and paper.policy.name == "raem_fisherrf"
+    assert (paper.policy.eps, paper.policy.beta1, paper.policy.beta2, paper.evaluation.sigma_hat) == (0.1, 0.2, 1.0, 1e-3)
+    assert paper == dataclasses.replace(ExperimentConfig(), mapping=paper.mapping)  # the defaults are the paper's
+    cpu = load_experiment_config(CONFIGS / "cpu.toml")
+    assert cpu.capture.width == 128 and cpu.mapping.iterations == 60 and cpu.policy.beta1 == 0.2
+    quick = load_experiment_config(QUICK)
+    assert quick.policy.beta1 != 0.2  # the demo's departure from the paper, stated in quick.toml
+    assert "beta1" in QUICK.read_text().split("[scene]")[0]
+    for cfg in (paper, cpu, quick):
+        assert load_experiment_config(tomllib.loads(dump_config(cfg))) == cfg
+
+
+@pytest.mark.parametrize(
+    "table, match",
+    [
+        ({"sed": 1}, "unknown key 'sed'"),
+        ({"protocol": {"stage1_view": 3}}, "protocol: unknown key 'stage1_view'"),
+        ({"policy": {"nmae": "fisherrf"}}, "policy: unknown key 'nmae'"),
+        ({"mapping": {"iteratons": 3}}, "mapping: unknown key 'iteratons'"),
+        ({"capture": {"width": "64"}}, "capture.width: expected an integer"),
+        ({"protocol": {"stage1_candidates": 0}}, "stage1_candidates must be positive"),
+        ({"protocol": {"heights": [2.0, 0.5]}}, "heights"),
+        ({"protocol": {"initial_views": [[0, 0, 1, 1, 1]]}}, r"initial_views\[0\]: expected 6 values"),
+        ({"policy": {"name": "fisher"}}, "unknown policy 'fisher'"),
+        ({"policy": {"stage1": "nope"}}, "unknown policy 'nope'"),
+        ({"policy": {"eps": 1.5}}, "eps must lie in"),
+        ({"scene": {"name": "default", "mesh": "room.obj"}}, "either name"),
+        ({"scene": {"mesh": "room.obj"}}, "needs a path file"),
+        ({"scene": {"up": "y"}}, "apply to a mesh only"),
+        ({"evaluation": {"sigma_hat": -1.0}}, "sigma_hat"),
+        ({"seed": -1}, "seed must be >= 0"),
+    ],
+)
+def test_config_errors_name_the_problem(table, match):
+    with pytest.raises(ConfigError, match=match):
+        load_experiment_config(table)
+
+
+def test_overrides_and_file_errors(tmp_path):
+    cfg = load_experiment_config(QUICK, ["policy.name=fisherrf", "protocol.heights=[0.6, 1.5]", "seed=4"])
+    assert cfg.policy.name == "fisherrf" and cfg.protocol.heights == (0.6, 1.5) and cfg.seed == 4
+    with pytest.raises(ConfigError, match="expected key=value"):
+        load_experiment_config(QUICK, ["policy.name"])
+    with pytest.raises(ConfigError, match="unknown key 'nmae'"):
+        load_experiment_config(QUICK, ["policy.nmae=x"])
+    with pytest.raises(ConfigError, match="not found"):
+        load_experiment_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[protocol\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_experiment_config(bad)
+
+
+def test_stage1_policy_of_each_family():
+    from raem_jax.experiment import stage1_policy
+
+    expect = {"fisherrf": "fisherrf", "raem_fisherrf": "fisherrf", "uniform_radius": "fisherrf",
+              "expected_distance": "fisherrf", "ray_entropy": "ray_entropy", "raem_ray_entropy": "ray_entropy", "random": "random"}
+    for name, s1 in expect.items():
+        assert stage1_policy(load_experiment_config({"policy": {"name": name}})) == s1
+    assert stage1_policy(load_experiment_config({"policy": {"name": "raem_fisherrf", "stage1": "random"}})) == "random"
+
+
+def test_surface_coverage_against_rendered_views():
+    """A view sees the samples in front of it and not those behind it or occluded."""
+    from raem_jax import look_at
+    from raem_jax.frames import Frame
+
+    cam = look_at((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0, 0, 1), width=32, height=32, fov_deg=90.0)
+    depth = np.full((32, 32), 2.0, np.float32)  # a wall at x = 2 (z-depth 2 everywhere)
+    frame = Frame(np.zeros((32, 32, 3), np.uint8), depth, cam)
+    pts = np.array([[2.0, 0.3, 0.2], [1.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [2.0, 5.0, 0.0], [3.0, 0.1, 0.0]])
+    seen = protocol.surface_coverage(pts, [frame])
+    # on the wall: seen; in front of the wall (not what the depth saw), behind the camera,
+    # outside the field of view, behind the wall: not seen
+    assert seen.tolist() == [True, False, False, False, False]
