@@ -314,3 +314,16 @@ def test_surface_coverage_against_rendered_views():
     # on the wall: seen; in front of the wall (not what the depth saw), behind the camera,
     # outside the field of view, behind the wall: not seen
     assert seen.tolist() == [True, False, False, False, False]
+
+
+def test_mesh_scene_paths_are_relative_to_the_config_file(tmp_path):
+    (tmp_path / "cfg").mkdir()
+    toml = tmp_path / "cfg" / "mesh.toml"
+    toml.write_text('[scene]\nmesh = "../room.obj"\npath = "path.csv"\nup = "y"\nscale = 0.5\n')
+    cfg = load_experiment_config(toml)
+    assert cfg.scene.mesh == str((tmp_path / "room.obj").resolve()) and cfg.scene.path == str((tmp_path / "cfg" / "path.csv").resolve())
+    assert cfg.scene.up == "y" and cfg.scene.scale == 0.5 and cfg.scene.name is None
+    # a missing mesh is reported before the run directory is touched
+    with pytest.raises(ValueError, match="scene.mesh: file not found"):
+        run_experiment(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

@@ -271,7 +271,10 @@ def load_experiment_config(source=None, overrides: Sequence[str] = ()) -> Experi
         overrides: ``dotted.key=value`` strings (see :func:`apply_overrides`).
 
     Returns:
-        The config. Raises :class:`raem_jax.config.ConfigError` naming the bad key or value.
+        The config. A scene's ``mesh`` and ``path`` are made absolute, relative to the config
+        file's folder (to the working directory for TOML text), so the run directory's
+        ``config.toml`` names the files that ran. Raises :class:`raem_jax.config.ConfigError`
+        naming the bad key or value.
     """
     if source is None:
         table: Mapping = {}
@@ -289,4 +292,13 @@ def load_experiment_config(source=None, overrides: Sequence[str] = ()) -> Experi
             table = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise _config.ConfigError(f"{origin}: not valid TOML: {e}") from None
-    return _config.load_config(ExperimentConfig, apply_overrides(table, overrides))
+    config = _config.load_config(ExperimentConfig, apply_overrides(table, overrides))
+    if isinstance(source, (str, Path)) and not isinstance(source, Mapping) and config.scene.mesh is not None:
+        base = Path(source).parent if (isinstance(source, Path) or str(source).endswith(".toml")) else Path.cwd()
+        scene = dataclasses.replace(
+            config.scene,
+            mesh=str((base / config.scene.mesh).resolve()),
+            path=str((base / config.scene.path).resolve()),
+        )
+        config = dataclasses.replace(config, scene=scene)
+    return config

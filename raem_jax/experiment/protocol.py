@@ -501,6 +501,9 @@ def run_experiment(
             raise rundir.RunDirError(f"--stage1-from {stage1_from}: not a run directory (no {rundir.CONFIG_FILE})")
         if stage1_from.resolve() == out.resolve():
             raise rundir.RunDirError("--stage1-from: the source must be another run directory")
+    for what, f in (("mesh", config.scene.mesh), ("path", config.scene.path)):
+        if f is not None and not Path(f).is_file():
+            raise ValueError(f"scene.{what}: file not found: {f}")
     rundir.prepare(out, _config.dump_config(config), force=force)
     records = rundir.read_steps(out)
     run = _Run(config, out, progress)
