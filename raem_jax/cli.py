@@ -29,7 +29,7 @@ import numpy as np
 from .gaussians import Gaussians
 from .risk import environment_mask, masking_radius, obstacle_mask, path_risk
 
-__all__ = ["main", "demo_scene", "QUICK_CONFIG"]
+__all__ = ["QUICK_CONFIG", "demo_scene", "main"]
 
 #: The demo's protocol (also what the tests run end to end).
 QUICK_CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "quick.toml"

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["ConfigError", "dump_config", "load_config"]
+__all__ = ["ConfigError", "dump_config", "load_config", "read_toml"]
 
 T = TypeVar("T")
 
@@ -114,6 +114,28 @@ def _build(cls: type[T], table: Mapping, where: str) -> T:
         raise ConfigError(f"{where or cls.__name__}: {e}") from e
 
 
+def read_toml(source: str | os.PathLike | Mapping | None) -> Mapping:
+    """The TOML document of a file (a path, or a string ending in ``.toml``), a TOML string or a mapping.
+
+    ``None`` gives an empty document; errors (missing file, invalid TOML) are a ConfigError.
+    """
+    if source is None:
+        return {}
+    if isinstance(source, Mapping):
+        return source
+    if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        text, origin = path.read_text(), str(path)
+    else:
+        text, origin = str(source), "<string>"
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{origin}: not valid TOML: {e}") from e
+
+
 def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None, *, section: str | None = None) -> T:
     """Build the frozen dataclass ``cls`` from a TOML file, a TOML string or a mapping, strictly.
 
@@ -121,23 +143,7 @@ def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None,
     """
     if not (dataclasses.is_dataclass(cls) and isinstance(cls, type)):
         raise TypeError(f"load_config: {cls!r} is not a dataclass type")
-    if source is None:
-        table: Mapping = {}
-    elif isinstance(source, Mapping):
-        table = source
-    else:
-        text, origin = None, None
-        if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
-            path = Path(source)
-            if not path.is_file():
-                raise ConfigError(f"config file not found: {path}")
-            text, origin = path.read_text(), str(path)
-        else:
-            text, origin = str(source), "<string>"
-        try:
-            table = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{origin}: not valid TOML: {e}") from e
+    table = read_toml(source)
     if section is not None:
         if section not in table:
             raise ConfigError(f"config has no [{section}] table")

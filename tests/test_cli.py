@@ -8,16 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import _mapper_adapter
 import numpy as np
 import pytest
 
-import _mapper_adapter
-
 _mapper_adapter.install()
 
-from raem_jax import cli, risk  # noqa: E402
-from raem_jax.experiment import protocol  # noqa: E402
-from raem_jax.scenes.load import up_rotation  # noqa: E402
+from raem_jax import cli, risk
+from raem_jax.experiment import protocol
+from raem_jax.scenes.load import up_rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "experiments" / "configs" / "quick.toml"
@@ -50,9 +49,23 @@ def test_toy_demo_prints_per_waypoint_table(capsys):
     assert "masked environment" in lines[-1]
 
 
+#: The demo with one view per stage and 4 candidates (the full demo is the slow test below).
+DEMO_SMALL = ["--set", "protocol.stage1_views=1", "--set", "protocol.stage2_views=1",
+              "--set", "protocol.stage1_candidates=4", "--set", "protocol.stage2_candidates=4"]
+
+
+@pytest.mark.slow
+def test_demo_full_quick_protocol(tmp_path, capsys):
+    _check_demo(tmp_path, capsys, [])
+
+
 def test_demo_quick_protocol(tmp_path, capsys):
+    _check_demo(tmp_path, capsys, DEMO_SMALL)
+
+
+def _check_demo(tmp_path, capsys, extra):
     out = tmp_path / "demo"
-    assert cli.main(["demo", "--out", str(out)]) == 0
+    assert cli.main(["demo", "--out", str(out), *extra]) == 0
     text = capsys.readouterr().out
     lines = text.splitlines()
     head = next(i for i, line in enumerate(lines) if line.split()[:2] == ["k", "d_hat"])
@@ -74,7 +87,8 @@ def test_demo_quick_protocol(tmp_path, capsys):
     # both runs share stage 1 (the same captured views), then differ in their policy
     f_steps = [json.loads(x) for x in (out / "fisherrf" / "steps.jsonl").read_text().splitlines()]
     r_steps = [json.loads(x) for x in (out / "raem_fisherrf" / "steps.jsonl").read_text().splitlines()]
-    assert [s["choice"] for s in f_steps[:3]] == [s.get("choice") for s in r_steps[:3]]
+    n1 = 1 + sum(s["stage"] == 1 for s in f_steps)
+    assert [s.get("choice") for s in f_steps[:n1]] == [s.get("choice") for s in r_steps[:n1]]
     assert {s["policy"] for s in r_steps if s["stage"] == 2} == {"raem_fisherrf"}
     # an existing non-empty folder that is not a demo is refused before any work
     other = tmp_path / "other"
@@ -210,7 +224,7 @@ def test_risk_on_a_reference_layout_ply(tmp_path, capsys):
     rows, lines = _rows(text)
     assert "anisotropic covariances" in lines[0]
     # reference: the float32 file values, transformed to world meters, brute-force AV@R (SPEC 6)
-    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)
     m = f32(file_means) @ rot.T * scale
     covs = np.stack([(_quat_rotmat(q) * np.exp(2 * s)) @ _quat_rotmat(q).T for q, s in zip(f32(quats), f32(log_scales))])
     covs = np.einsum("ij,njk,lk->nil", rot, covs, rot) * scale**2

@@ -6,25 +6,24 @@ import math
 import tomllib
 from pathlib import Path
 
+import _mapper_adapter
 import numpy as np
 import pytest
 
-import _mapper_adapter
-
 _mapper_adapter.install()
 
-from raem_jax import load_ply, metrics, read_frames, risk  # noqa: E402
-from raem_jax.config import ConfigError, dump_config  # noqa: E402
-from raem_jax.experiment import (  # noqa: E402
+from raem_jax import load_ply, metrics, read_frames, risk
+from raem_jax.config import ConfigError, dump_config
+from raem_jax.experiment import (
     ExperimentConfig,
     RunDirError,
     load_experiment_config,
+    protocol,
     run_experiment,
     stage1_key,
 )
-from raem_jax.experiment import protocol  # noqa: E402
-from raem_jax.groundtruth import surface_distance  # noqa: E402
-from raem_jax.scenes import procedural  # noqa: E402
+from raem_jax.groundtruth import surface_distance
+from raem_jax.scenes import procedural
 
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 QUICK = CONFIGS / "quick.toml"
@@ -110,14 +109,14 @@ def test_quick_run_outputs(quick_run):
 
 
 def test_quick_run_metrics_recomputed_from_map_and_scene(quick_run):
-    config, out, _ = quick_run
+    _, out, _ = quick_run
     _, m = _read(out)
     scene = procedural("default")
     g = load_ply(out / "map.ply")
     d_hat = surface_distance(scene, scene.path)
     np.testing.assert_allclose(m["d_hat"], d_hat, atol=1e-12)
     obst = risk.obstacle_mask(g, scene.floor_height)
-    alpha, index = risk.path_risk(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
+    alpha, _ = risk.path_risk(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
     mu, sigma = metrics.closest_distance(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
     # independent W2 of two normals, per waypoint (map.ply is float32: compare to its rounding)
     w2 = np.hypot(np.asarray(mu, float) - d_hat, np.asarray(sigma, float) - 1e-3)

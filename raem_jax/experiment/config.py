@@ -180,7 +180,7 @@ PolicySection = dataclasses.make_dataclass(
     "PolicySection",
     [
         ("name", str, dataclasses.field(default="raem_fisherrf")),
-        ("stage1", typing.Optional[str], dataclasses.field(default=None)),
+        ("stage1", str | None, dataclasses.field(default=None)),
         ("floor_rule", bool, dataclasses.field(default=True)),
         *_policy_fields(),
     ],
@@ -276,22 +276,7 @@ def load_experiment_config(source=None, overrides: Sequence[str] = ()) -> Experi
         ``config.toml`` names the files that ran. Raises :class:`raem_jax.config.ConfigError`
         naming the bad key or value.
     """
-    if source is None:
-        table: Mapping = {}
-    elif isinstance(source, Mapping):
-        table = source
-    else:
-        path = Path(source)
-        if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and source.endswith(".toml")):
-            if not path.is_file():
-                raise _config.ConfigError(f"config file not found: {path}")
-            text, origin = path.read_text(), str(path)
-        else:
-            text, origin = str(source), "<string>"
-        try:
-            table = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise _config.ConfigError(f"{origin}: not valid TOML: {e}") from None
+    table = _config.read_toml(source)
     config = _config.load_config(ExperimentConfig, apply_overrides(table, overrides))
     if isinstance(source, (str, Path)) and not isinstance(source, Mapping) and config.scene.mesh is not None:
         base = Path(source).parent if (isinstance(source, Path) or str(source).endswith(".toml")) else Path.cwd()

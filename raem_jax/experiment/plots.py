@@ -8,7 +8,7 @@ import numpy as np
 
 from .rundir import atomic_write
 
-__all__ = ["plot_risk", "plot_environment", "plot_uncertainty", "plot_w2_steps"]
+__all__ = ["plot_environment", "plot_risk", "plot_uncertainty", "plot_w2_steps"]
 
 
 def _figure(*args, **kwargs):
@@ -39,7 +39,7 @@ def plot_risk(path, alpha, mu, d_hat, *, eps: float, title: str = "") -> None:
     """
     plt, (fig, ax) = _figure(figsize=(6, 3.2))
     k = np.arange(len(d_hat))
-    finite = lambda x: np.where(np.isfinite(x), x, np.nan)  # noqa: E731
+    finite = lambda x: np.where(np.isfinite(x), x, np.nan)
     ax.plot(k, d_hat, "k-o", label=r"true clearance $\hat d_k$")
     ax.plot(k, finite(np.asarray(mu, float)), "b-s", label=r"map: $\|\mu_{i^*} - p_k\|$")
     ax.plot(k, finite(np.asarray(alpha, float)), "r-^", label=rf"map: $\alpha_k$ = AV@R$_{{{eps}}}$")

@@ -32,7 +32,6 @@ last bits of losses and scores may differ, and a near-tie between candidates may
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from collections.abc import Callable
@@ -50,7 +49,7 @@ from ..policies import _MASKED, policy_mask
 from . import plots, rundir
 from .config import ExperimentConfig, ProtocolConfig, stage1_policy
 
-__all__ = ["Results", "run_experiment", "build_scene", "initial_cameras", "stage1_key", "surface_coverage"]
+__all__ = ["Results", "build_scene", "initial_cameras", "run_experiment", "stage1_key", "surface_coverage"]
 
 #: Progress callback: ``progress(step, total_steps, phase)``, phase e.g. "stage 1: score 250 candidates".
 Progress = Callable[[int, int, str], None]
@@ -232,7 +231,7 @@ class _Run:
         rgb, depth = self.gt.render(camera)
         return Frame(rgb, depth, camera)
 
-    def fit(self, frame: Frame, step: int):
+    def fit(self, frame: Frame):
         """Add ``frame`` to the map; write it into ``frames/`` (its index is its place in the mapper)."""
         index = len(self.mapper.frames)
         ms = self.mapper.add_frame(frame)
@@ -258,13 +257,13 @@ class _Run:
         wall = {"capture": 0.0, "fit": 0.0}
         mapping_steps, poses = [], []
         for cam in cams:
-            self.progress(0, self.total, f"initial view: capture")
+            self.progress(0, self.total, "initial view: capture")
             t = time.perf_counter()
             frame = self.capture(cam)
             wall["capture"] += time.perf_counter() - t
             self.progress(0, self.total, f"initial view: fit ({self.config.mapping.iterations} iterations)")
             t = time.perf_counter()
-            mapping_steps.append(self.fit(frame, 0).to_dict())
+            mapping_steps.append(self.fit(frame).to_dict())
             wall["fit"] += time.perf_counter() - t
             poses.append(camera_to_dict(cam))
         t = time.perf_counter()
@@ -322,7 +321,7 @@ class _Run:
 
         self.progress(step, self.total, f"stage {stage}: fit ({cfg.mapping.iterations} iterations)")
         t = time.perf_counter()
-        ms = self.fit(frame, step)
+        ms = self.fit(frame)
         wall["fit"] = time.perf_counter() - t
 
         self.progress(step, self.total, f"stage {stage}: evaluate")
@@ -370,7 +369,7 @@ class _Run:
         src_cfg_file = source / rundir.CONFIG_FILE
         if not src_cfg_file.is_file():
             raise rundir.RunDirError(f"--stage1-from {source}: not a run directory (no {rundir.CONFIG_FILE})")
-        src_cfg = load_config(ExperimentConfig, tomllib_load(src_cfg_file))
+        src_cfg = load_config(ExperimentConfig, src_cfg_file)
         if stage1_key(src_cfg) != stage1_key(self.config):
             raise rundir.RunDirError(f"--stage1-from {source}: its stage 1 differs from this config's (scene, capture, protocol, mapping, stage-1 policy or seed)")
         state = rundir.state_path(source, None)
@@ -395,8 +394,6 @@ class _Run:
 
     # ------------------------------------------------------------------ the end
     def finish(self, records: list[dict], t_run: float) -> Results:
-        from ..risk import obstacle_mask
-
         g = self.mapper.gaussians
         save_ply(self.out / "map.ply", g)
         last = records[-1]
@@ -439,8 +436,6 @@ class _Run:
         return Results(self.out, self.config, metrics, tuple(records), g)
 
     def _plots(self, g: Gaussians, records: list[dict], metrics: dict) -> None:
-        from ..risk import obstacle_mask
-
         title = f"{self.scene.name}, {self.config.policy.name} (stage 1: {metrics['stage1_policy']})"
         plots.plot_risk(self.out / "plots" / "risk.png", metrics["alpha"], metrics["mu"], metrics["d_hat"], eps=self.pc.eps, title=title)
         name = self.config.policy.name if self.config.policy.name in _MASKED else "raem_fisherrf"
@@ -460,12 +455,6 @@ class _Run:
             self.out / "plots" / "w2_steps.png", [r["step"] for r in records], [r["w2_mean"] for r in records],
             [r["stage"] for r in records], title=title,
         )
-
-
-def tomllib_load(path: Path) -> dict:
-    import tomllib
-
-    return tomllib.loads(Path(path).read_text())
 
 
 def run_experiment(

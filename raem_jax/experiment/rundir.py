@@ -20,20 +20,20 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
+from ..frames import _atomic
+
 __all__ = [
+    "STAGE1_STATE",
     "RunDirError",
+    "append_step",
     "atomic_write",
     "atomic_write_text",
     "prepare",
     "read_steps",
-    "append_step",
     "state_path",
-    "STAGE1_STATE",
 ]
 
 CONFIG_FILE = "config.toml"
@@ -55,17 +55,7 @@ def atomic_write(path, write) -> None:
         path: the destination file.
         write: a function writing the file's content to the path it is given.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic(Path(path), write)
 
 
 def atomic_write_text(path, text: str) -> None:
