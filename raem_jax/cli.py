@@ -56,15 +56,17 @@ class Progress:
         self.label, self.width, self.t0 = label, width, time.perf_counter()
         self._open = False
 
-    def __call__(self, step: int, total: int, phase: str) -> None:
+    def __call__(self, step: int, total: int, phase: str, detail: str | None = None) -> None:
+        """Report ``phase`` of ``step`` of ``total``; ``detail`` (within a phase) only updates a terminal's bar."""
         t = time.perf_counter() - self.t0
         head = f"{self.label}: " if self.label else ""
         if self.tty:
-            filled = int(round(self.width * step / max(total, 1)))
+            filled = round(self.width * step / max(total, 1))
             bar = "#" * filled + "-" * (self.width - filled)
-            self.stream.write(f"\r\x1b[K{head}[{bar}] step {min(step, total)}/{total} {phase} ({t:.0f} s)")
+            more = f": {detail}" if detail else ""
+            self.stream.write(f"\r\x1b[K{head}[{bar}] step {min(step, total)}/{total} {phase}{more} ({t:.0f} s)")
             self._open = True
-        else:
+        elif detail is None:
             self.stream.write(f"{head}step {min(step, total)}/{total}: {phase} ({t:.0f} s)\n")
         self.stream.flush()
 

@@ -37,7 +37,7 @@ class Mapper:
         self._steps = []
         self._g = None
 
-    def add_frame(self, frame):
+    def add_frame(self, frame, *, on_iteration=None):
         t0 = time.perf_counter()
         new = mapping.unproject(frame.rgb, frame.depth, frame.camera, stride=self.config.stride)
         self._g = new if self._g is None else self._g.append(new)

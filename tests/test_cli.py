@@ -128,9 +128,11 @@ def test_progress_bar_on_a_terminal():
     for stream in (tty, pipe):
         bar = cli.Progress(stream, label="x")
         bar(1, 4, "fit")
+        bar(1, 4, "fit", "iteration 3/60")
         bar(2, 4, "score")
         bar.close()
-    assert tty.getvalue().count("\r") == 2 and "[############------------] step 2/4 score" in tty.getvalue()
+    assert "fit: iteration 3/60" in tty.getvalue() and "iteration" not in pipe.getvalue()
+    assert tty.getvalue().count("\r") == 3 and "[############------------] step 2/4 score" in tty.getvalue()
     assert pipe.getvalue().splitlines()[0].startswith("x: step 1/4: fit") and "\r" not in pipe.getvalue()
 
 

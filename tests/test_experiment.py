@@ -38,7 +38,7 @@ class Interrupt(Exception):
 
 
 def _stop_at(step: int, phase: str):
-    def progress(s, total, p):
+    def progress(s, total, p, detail=None):
         if s == step and phase in p:
             raise Interrupt(f"stopped at step {s}: {p}")
 

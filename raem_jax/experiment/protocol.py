@@ -51,8 +51,9 @@ from .config import ExperimentConfig, ProtocolConfig, stage1_policy
 
 __all__ = ["Results", "build_scene", "initial_cameras", "run_experiment", "stage1_key", "surface_coverage"]
 
-#: Progress callback: ``progress(step, total_steps, phase)``, phase e.g. "stage 1: score 250 candidates".
-Progress = Callable[[int, int, str], None]
+#: Progress callback: ``progress(step, total_steps, phase, detail=None)``; phase e.g. "stage 1: score
+#: 250 candidates", detail e.g. "iteration 12/60" (frequent updates within a phase).
+Progress = Callable[..., None]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -203,7 +204,7 @@ class _Run:
 
     def __init__(self, config: ExperimentConfig, out: Path, progress: Progress | None):
         self.config, self.out = config, out
-        self.progress = progress or (lambda step, total, phase: None)
+        self.progress = progress or (lambda step, total, phase, detail=None: None)
         self.scene = build_scene(config)
         self.pc = config.policy.policy_config(self.scene.floor_height)
         self.total = config.protocol.num_steps
@@ -231,10 +232,15 @@ class _Run:
         rgb, depth = self.gt.render(camera)
         return Frame(rgb, depth, camera)
 
-    def fit(self, frame: Frame):
+    def fit(self, frame: Frame, step: int, phase: str):
         """Add ``frame`` to the map; write it into ``frames/`` (its index is its place in the mapper)."""
         index = len(self.mapper.frames)
-        ms = self.mapper.add_frame(frame)
+        n = self.config.mapping.iterations
+
+        def on_iteration(i, loss):
+            self.progress(step, self.total, phase, f"iteration {i + 1}/{n}, loss {float(loss):.4g}")
+
+        ms = self.mapper.add_frame(frame, on_iteration=on_iteration)
         write_frame(self.out / "frames", index, frame)
         return ms
 
@@ -261,9 +267,10 @@ class _Run:
             t = time.perf_counter()
             frame = self.capture(cam)
             wall["capture"] += time.perf_counter() - t
-            self.progress(0, self.total, f"initial view: fit ({self.config.mapping.iterations} iterations)")
+            phase = f"initial view: fit ({self.config.mapping.iterations} iterations)"
+            self.progress(0, self.total, phase)
             t = time.perf_counter()
-            mapping_steps.append(self.fit(frame).to_dict())
+            mapping_steps.append(self.fit(frame, 0, phase).to_dict())
             wall["fit"] += time.perf_counter() - t
             poses.append(camera_to_dict(cam))
         t = time.perf_counter()
@@ -319,9 +326,10 @@ class _Run:
         frame = self.capture(chosen)
         wall["capture"] = time.perf_counter() - t
 
-        self.progress(step, self.total, f"stage {stage}: fit ({cfg.mapping.iterations} iterations)")
+        phase = f"stage {stage}: fit ({cfg.mapping.iterations} iterations)"
+        self.progress(step, self.total, phase)
         t = time.perf_counter()
-        ms = self.fit(frame)
+        ms = self.fit(frame, step, phase)
         wall["fit"] = time.perf_counter() - t
 
         self.progress(step, self.total, f"stage {stage}: evaluate")
@@ -474,7 +482,8 @@ def run_experiment(
         force: start afresh on a run directory of another config.
         stage1_from: a run directory whose finished stage 1 this run starts from (same
             :func:`stage1_key`); the result equals running stage 1 again.
-        progress: called as ``progress(step, total_steps, phase)`` before each phase.
+        progress: called as ``progress(step, total_steps, phase)`` before each phase, and with
+            ``detail=`` within a phase (every mapping iteration).
 
     Returns:
         :class:`Results`. Raises ``ValueError`` (:class:`~raem_jax.experiment.rundir.RunDirError`,
