@@ -33,8 +33,6 @@ __all__ = ["QUICK_CONFIG", "demo_scene", "main"]
 
 #: The demo's protocol (also what the tests run end to end).
 QUICK_CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "quick.toml"
-#: The paper's masking-radius scale beta_1 (SPEC 7).
-PAPER_BETA1 = 0.2
 
 
 def _version() -> str:
@@ -182,6 +180,7 @@ def _demo(args: argparse.Namespace) -> int:
     if args.toy:
         return _toy_demo(args)
     from .experiment import run_experiment
+    from .experiment.protocol import PAPER_BETA1
 
     if not QUICK_CONFIG.is_file():
         raise ValueError(f"the demo's config is missing: {QUICK_CONFIG} (run from a checkout of raem_jax)")
@@ -203,9 +202,9 @@ def _demo(args: argparse.Namespace) -> int:
     beta1 = configs["raem_fisherrf"].policy.beta1
     if beta1 != PAPER_BETA1:
         print(
-            f"note: beta1 = {beta1} (the paper's is {PAPER_BETA1}); with 0.2 a ball holds a Gaussian only where "
-            f"alpha_k < about 0.17 m (SPEC 7), which a map fitted from so few small views rarely reaches, so the "
-            f"mask would be empty and RaEM would fall back to FisherRF."
+            f"note: beta1 = {beta1}, not the paper's {PAPER_BETA1} (quick.toml says why): r_mask = beta1 exp(-alpha_k) "
+            f"holds Gaussians only near waypoints with small alpha_k (< about 0.17 m for 0.2, SPEC 7); on a map of a "
+            f"few small views that is one waypoint or none. The table below shows the mask both radii give."
         )
     metrics, dirs = {}, {}
     for name in DEMO_POLICIES:
@@ -220,11 +219,11 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"W2 per waypoint [m] after all {m0['views']} views (stage 2 of raem_fisherrf started from fisherrf's stage 1):")
     _print_w2_table(metrics, m0["d_hat"])
     mr = metrics["raem_fisherrf"]
-    print("RaEM mask M(p) at each stage-2 step of raem_fisherrf:")
+    print(f"RaEM mask M(p) at each stage-2 step of raem_fisherrf (beta1 = {beta1}; with the paper's {PAPER_BETA1}):")
     stage2_steps = list(range(base.protocol.stage1_views + 1, base.protocol.num_steps))
-    for step, size in zip(stage2_steps, mr["mask_sizes_stage2"]):
+    for step, size, paper in zip(stage2_steps, mr["mask_sizes_stage2"], mr["raem_mask_sizes_paper_stage2"]):
         note = "  (empty: fell back to the unmasked FisherRF score)" if step in mr["mask_empty_steps"] else ""
-        print(f"  step {step}: {size} Gaussians{note}")
+        print(f"  step {step}: {size} Gaussians (beta1 = {PAPER_BETA1}: {paper}){note}")
     for name in DEMO_POLICIES:
         print(f"run directory ({name}): {dirs[name]}")
     return 0

@@ -13,6 +13,7 @@ from raem_jax import mapping
 class MappingConfig:
     iterations: int = 60
     stride: int = 1
+    window: int = 3
 
 
 @dataclasses.dataclass(frozen=True)

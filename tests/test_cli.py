@@ -80,9 +80,9 @@ def _check_demo(tmp_path, capsys, extra):
     # RaEM acts: a non-empty mask at every stage-2 step, and the departure from beta1 = 0.2 is stated
     sizes = metrics["raem_fisherrf"]["mask_sizes_stage2"]
     assert sizes and all(s > 0 for s in sizes)
-    for s in sizes:
-        assert f": {s} Gaussians" in text
-    assert "beta1 = 1.0 (the paper's is 0.2)" in text
+    for s, paper in zip(sizes, metrics["raem_fisherrf"]["raem_mask_sizes_paper_stage2"]):
+        assert f": {s} Gaussians (beta1 = 0.2: {paper})" in text
+    assert "not the paper's 0.2 (quick.toml says why)" in text
     assert f"run directory (raem_fisherrf): {out / 'raem_fisherrf'}" in text
     # both runs share stage 1 (the same captured views), then differ in their policy
     f_steps = [json.loads(x) for x in (out / "fisherrf" / "steps.jsonl").read_text().splitlines()]

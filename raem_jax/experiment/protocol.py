@@ -19,7 +19,9 @@ uses ``jax.random.fold_in(PRNGKey(seed), k)``, so a step's randomness does not d
 history and a resumed run draws what an uninterrupted one draws. The mapper is seeded with
 ``seed``. After every step the map is evaluated (SPEC 9): alpha_k and the AV@R-closest Gaussian
 per waypoint, the W2 per waypoint against ``N(d_hat_k, sigma_hat^2)``, ``w2_mean``, ``w2_joint``,
-the Gaussian count, and the coverage (the fraction of obstacle-surface samples within
+the Gaussian count, the size of the RaEM mask with the paper's beta1 = 0.2, beta2 = 1 on the
+map the step selected on (``raem_mask_size_paper``, whatever the config's radius), and the
+coverage (the fraction of obstacle-surface samples within
 ``coverage_radius`` of the path seen by at least one captured view: projected inside a view, in
 front of it, and within 2 cm + 2 % of its depth there).
 
@@ -50,6 +52,9 @@ from . import plots, rundir
 from .config import ExperimentConfig, ProtocolConfig, stage1_policy
 
 __all__ = ["Results", "build_scene", "initial_cameras", "run_experiment", "stage1_key", "surface_coverage"]
+
+#: The paper's RaEM radius parameters (SPEC 7); every step records the mask they give on its map.
+PAPER_BETA1, PAPER_BETA2 = 0.2, 1.0
 
 #: Progress callback: ``progress(step, total_steps, phase, detail=None)``; phase e.g. "stage 1: score
 #: 250 candidates", detail e.g. "iteration 12/60" (frequent updates within a phase).
@@ -345,6 +350,8 @@ class _Run:
                 title=f"step {step} (stage {stage}, {name}): the chosen view",
             )
         masked = name in _MASKED
+        paper = dataclasses.replace(self.pc, beta1=PAPER_BETA1, beta2=PAPER_BETA2)
+        paper_mask = int(np.asarray(policy_mask("raem_fisherrf", g, self.scene.path, paper)).sum())
         wall["total"] = time.perf_counter() - t0
         record = {
             "step": step,
@@ -362,6 +369,7 @@ class _Run:
             "mask_size": sel.mask_size,
             "mask_empty": bool(masked and sel.mask_size == 0),
             "fallback": "unmasked score" if sel.fell_back else None,
+            "raem_mask_size_paper": paper_mask,
             "uncertainty_sum": {"before": float(before.sum()), "after": float(after.sum())},
             "mapping": [ms.to_dict()],
             **ev,
@@ -431,6 +439,7 @@ class _Run:
             "w2_mean_per_step": [r["w2_mean"] for r in records],
             "w2_mean_after_stage1": next((r["w2_mean"] for r in records if r["step"] == self.config.protocol.stage1_views), None),
             "mask_sizes_stage2": [r["mask_size"] for r in stage2],
+            "raem_mask_sizes_paper_stage2": [r["raem_mask_size_paper"] for r in stage2],
             "mask_empty_steps": [r["step"] for r in records if r.get("mask_empty")],
             "fallback_steps": [r["step"] for r in records if r.get("fallback")],
             "wall_s": wall,
