@@ -190,6 +190,7 @@ def test_stage2_from_a_saved_stage1_equals_a_full_run(small_run, tmp_path):
     other = load_experiment_config(QUICK, [*SMALL, "seed=1"])
     with pytest.raises(RunDirError, match="stage 1 differs"):
         run_experiment(other, tmp_path / "other", stage1_from=tmp_path / "fisherrf")
+    assert not (tmp_path / "other").exists(), "checked before the run directory is made"
 
 
 # ------------------------------------------------------------------------------------ run directories

@@ -380,20 +380,8 @@ class _Run:
     # ------------------------------------------------------------------ stage-1 reuse
     def reuse_stage1(self, source: Path) -> list[dict]:
         """Start from the saved stage 1 of the run in ``source``; returns the copied records."""
-        from ..config import load_config
-
-        src_cfg_file = source / rundir.CONFIG_FILE
-        if not src_cfg_file.is_file():
-            raise rundir.RunDirError(f"--stage1-from {source}: not a run directory (no {rundir.CONFIG_FILE})")
-        src_cfg = load_config(ExperimentConfig, src_cfg_file)
-        if stage1_key(src_cfg) != stage1_key(self.config):
-            raise rundir.RunDirError(f"--stage1-from {source}: its stage 1 differs from this config's (scene, capture, protocol, mapping, stage-1 policy or seed)")
-        state = rundir.state_path(source, None)
-        n1 = self.config.protocol.stage1_views + 1
-        records = rundir.read_steps(source)[:n1]
-        if not state.is_file() or len(records) < n1:
-            raise rundir.RunDirError(f"--stage1-from {source}: the run has not finished stage 1")
-        self.mapper = Mapper.restore(state)
+        records = rundir.read_steps(source)[: self.config.protocol.stage1_views + 1]
+        self.mapper = Mapper.restore(rundir.state_path(source, None))
         for i, f in enumerate(self.mapper.frames):
             write_frame(self.out / "frames", i, f)
         plots_src = source / "plots" / "uncertainty"
@@ -508,6 +496,15 @@ def run_experiment(
             raise rundir.RunDirError(f"--stage1-from {stage1_from}: not a run directory (no {rundir.CONFIG_FILE})")
         if stage1_from.resolve() == out.resolve():
             raise rundir.RunDirError("--stage1-from: the source must be another run directory")
+        source_config = _config.load_config(ExperimentConfig, stage1_from / rundir.CONFIG_FILE)
+        if stage1_key(source_config) != stage1_key(config):
+            raise rundir.RunDirError(
+                f"--stage1-from {stage1_from}: its stage 1 differs from this config's "
+                "(scene, capture, protocol, mapping, stage-1 policy or seed)"
+            )
+        n1 = config.protocol.stage1_views + 1
+        if not rundir.state_path(stage1_from, None).is_file() or len(rundir.read_steps(stage1_from)) < n1:
+            raise rundir.RunDirError(f"--stage1-from {stage1_from}: the run has not finished stage 1")
     for what, f in (("mesh", config.scene.mesh), ("path", config.scene.path)):
         if f is not None and not Path(f).is_file():
             raise ValueError(f"scene.{what}: file not found: {f}")
@@ -520,7 +517,7 @@ def run_experiment(
             if not state.is_file():
                 raise rundir.RunDirError(f"{out}: the mapper state of step {len(records) - 1} is missing; use --force to start afresh")
             run.mapper = Mapper.restore(state)
-        elif stage1_from is not None and config.protocol.stage1_views >= 0:
+        elif stage1_from is not None:
             records = run.reuse_stage1(stage1_from)
         else:
             run.mapper = Mapper(config.mapping, seed=config.seed)
