@@ -169,14 +169,18 @@ def test_errors_are_one_line_before_any_work(args, match, tmp_path, capsys, monk
     assert match in err
 
 
-def test_help_and_version():
+def test_help_and_version(capsys):
     for cmd in ([], ["run"], ["demo"], ["risk"]):
-        p = subprocess.run([sys.executable, "-m", "raem_jax.cli", *cmd, "--help"], capture_output=True, text=True, cwd=ROOT)
-        assert p.returncode == 0 and "usage: raem" in p.stdout, p.stderr
-    p = subprocess.run([sys.executable, "-m", "raem_jax.cli", "--version"], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 0 and p.stdout.startswith("raem ")
-    p = subprocess.run([sys.executable, "-m", "raem_jax.cli", "run"], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2 and "Traceback" not in p.stderr and "CONFIG" in p.stderr
+        with pytest.raises(SystemExit) as e:
+            cli.main([*cmd, "--help"])
+        assert e.value.code == 0 and "usage: raem" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run"])  # a missing argument: argparse's one-line usage error, exit status 2
+    assert e.value.code == 2 and "CONFIG" in capsys.readouterr().err
+    # the module runs as a script (python -m raem_jax.cli)
+    code = "import sys, runpy; sys.argv = ['raem', '--version']; runpy.run_module('raem_jax.cli', run_name='__main__')"
+    p = subprocess.run([sys.executable, "-c", code + "\n"], capture_output=True, text=True, cwd=ROOT, check=False)
+    assert p.returncode == 0 and p.stdout.startswith("raem "), p.stderr
 
 
 # ------------------------------------------------------------------------------------ risk
