@@ -37,10 +37,12 @@ class Interrupt(Exception):
     """Raised by a progress callback to stop a run in the middle of a phase."""
 
 
-def _stop_at(step: int, phase: str):
-    def progress(s, total, p, detail=None):
-        if s == step and phase in p:
-            raise Interrupt(f"stopped at step {s}: {p}")
+def _stop_at(step: int, phase: str, detail: str | None = None):
+    """A progress callback that interrupts the run at ``phase`` of ``step`` (at ``detail`` within it)."""
+
+    def progress(s, total, p, d=None):
+        if s == step and phase in p and (detail is None or (d is not None and detail in d)):
+            raise Interrupt(f"stopped at step {s}: {p} {d or ''}")
 
     return progress
 
@@ -153,7 +155,7 @@ def test_resume_after_interruptions_in_stage1_and_stage2(small_run, tmp_path):
     s2 = 2  # a stage-2 step, in the middle of its scoring
     assert config.protocol.stage1_views == 1 and config.protocol.stage2_views == 1
     with pytest.raises(Interrupt):
-        run_experiment(config, out, progress=_stop_at(s1, "fit"))
+        run_experiment(config, out, progress=_stop_at(s1, "fit", f"iteration {config.mapping.iterations // 2}/"))
     assert len(_read_steps(out)) == s1
     with pytest.raises(Interrupt):
         run_experiment(config, out, progress=_stop_at(s2, "score"))
@@ -242,7 +244,7 @@ def test_shipped_configs_load():
     assert (paper.policy.eps, paper.policy.beta1, paper.policy.beta2, paper.evaluation.sigma_hat) == (0.1, 0.2, 1.0, 1e-3)
     assert paper == dataclasses.replace(ExperimentConfig(), mapping=paper.mapping)  # the defaults are the paper's
     cpu = load_experiment_config(CONFIGS / "cpu.toml")
-    assert cpu.capture.width == 128 and cpu.mapping.iterations == 60 and cpu.policy.beta1 == 0.2
+    assert cpu.capture.width == 64 and cpu.mapping.iterations == 60 and cpu.policy.beta1 == 0.2
     quick = load_experiment_config(QUICK)
     assert quick.policy.beta1 != 0.2  # the demo's departure from the paper, stated in quick.toml
     assert "beta1" in QUICK.read_text().split("[scene]")[0]
