@@ -8,11 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import _mapper_adapter
 import numpy as np
 import pytest
-
-_mapper_adapter.install()
 
 from raem_jax import cli, risk
 from raem_jax.experiment import protocol

@@ -6,11 +6,8 @@ import math
 import tomllib
 from pathlib import Path
 
-import _mapper_adapter
 import numpy as np
 import pytest
-
-_mapper_adapter.install()
 
 from raem_jax import load_ply, metrics, read_frames, risk
 from raem_jax.config import ConfigError, dump_config
