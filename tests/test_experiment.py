@@ -14,6 +14,7 @@ from raem_jax.config import ConfigError, dump_config
 from raem_jax.experiment import (
     ExperimentConfig,
     RunDirError,
+    evaluation,
     load_experiment_config,
     protocol,
     run_experiment,
@@ -309,7 +310,7 @@ def test_surface_coverage_against_rendered_views():
     depth = np.full((32, 32), 2.0, np.float32)  # a wall at x = 2 (z-depth 2 everywhere)
     frame = Frame(np.zeros((32, 32, 3), np.uint8), depth, cam)
     pts = np.array([[2.0, 0.3, 0.2], [1.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [2.0, 5.0, 0.0], [3.0, 0.1, 0.0]])
-    seen = protocol.surface_coverage(pts, [frame])
+    seen = evaluation.surface_coverage(pts, [frame])
     # on the wall: seen; in front of the wall (not what the depth saw), behind the camera,
     # outside the field of view, behind the wall: not seen
     assert seen.tolist() == [True, False, False, False, False]

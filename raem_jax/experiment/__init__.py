@@ -2,6 +2,7 @@
 
 - :mod:`~raem_jax.experiment.config`: :class:`ExperimentConfig` and its parts, strict TOML loading.
 - :mod:`~raem_jax.experiment.protocol`: :func:`run_experiment` and :class:`Results`.
+- :mod:`~raem_jax.experiment.evaluation`: risk, W2 and coverage after each step.
 - :mod:`~raem_jax.experiment.rundir`: the run directory's layout, atomic writes, resume.
 - :mod:`~raem_jax.experiment.plots`: the run's plots (matplotlib, Agg).
 

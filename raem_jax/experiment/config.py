@@ -5,10 +5,10 @@ One TOML document per run, one table per part::
     seed = 0
     [scene]       # name = "default" (the procedural suite) or mesh = "...", path = "...", up, scale, floor_height
     [capture]     # width, height, fov_deg
-    [protocol]    # initial view, stage sizes, candidates, radii, clearance, heights
+    [protocol]    # initial view, stage sizes, candidates, radii, clearance, heights, coverage radius
     [mapping]     # raem_jax.mapping.MappingConfig
     [policy]      # name, stage1 and every field of raem_jax.policies.PolicyConfig
-    [evaluation]  # sigma_hat, coverage radius, plots
+    [evaluation]  # sigma_hat, plots
 
 :func:`load_experiment_config` reads it with :func:`raem_jax.config.load_config` (an unknown or
 mistyped key is an error naming it) and applies ``--set key=value`` overrides first.

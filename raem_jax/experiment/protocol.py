@@ -50,8 +50,9 @@ from ..ply import save_ply
 from ..policies import _MASKED, policy_mask
 from . import plots, rundir
 from .config import ExperimentConfig, ProtocolConfig, stage1_policy
+from .evaluation import Evaluator
 
-__all__ = ["Results", "build_scene", "initial_cameras", "run_experiment", "stage1_key", "surface_coverage"]
+__all__ = ["Results", "build_scene", "initial_cameras", "run_experiment", "stage1_key"]
 
 #: The paper's RaEM radius parameters (SPEC 7); every step records the mask they give on its map.
 PAPER_BETA1, PAPER_BETA2 = 0.2, 1.0
@@ -115,94 +116,6 @@ def stage1_key(config: ExperimentConfig) -> str:
     return _config.dump_config(dataclasses.replace(config, policy=pol, protocol=prot))
 
 
-# --------------------------------------------------------------------------------- evaluation
-def _polyline_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
-    """3D distance from points (M, 3) to the path's polyline."""
-    if len(path) == 1:
-        return np.linalg.norm(points - path[0], axis=1)
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    t = np.clip(np.einsum("mkd,kd->mk", points[:, None] - a[None], ab) / np.maximum(np.sum(ab**2, -1), 1e-18), 0, 1)
-    closest = a[None] + t[..., None] * ab[None]
-    return np.min(np.linalg.norm(points[:, None] - closest, axis=-1), axis=1)
-
-
-def _coverage_samples(scene, path: np.ndarray, radius: float, count: int = 20000) -> np.ndarray:
-    import trimesh
-
-    samples, _ = trimesh.sample.sample_surface(scene.obstacle_mesh(), count, seed=0)
-    samples = np.asarray(samples, np.float64)
-    return samples[_polyline_distance(samples, path) <= radius]
-
-
-def surface_coverage(samples: np.ndarray, frames) -> np.ndarray:
-    """Which surface samples (M, 3) at least one of ``frames`` sees (projected inside, depth-consistent).
-
-    Arguments:
-        samples: world points on the obstacle surface.
-        frames: captured :class:`raem_jax.frames.Frame` views.
-
-    Returns:
-        bool (M,). A sample is seen by a view when it projects into the image in front of the
-        camera and its z-depth is within 2 cm + 2 % of the view's depth at that pixel.
-    """
-    seen = np.zeros(len(samples), bool)
-    hom = np.column_stack([samples, np.ones(len(samples))])
-    for f in frames:
-        c = f.camera
-        pc = hom @ np.asarray(c.w2c, np.float64).T
-        z = pc[:, 2]
-        zs = np.where(z > c.near, z, 1.0)
-        u = np.floor(float(c.fx) * pc[:, 0] / zs + float(c.cx)).astype(np.int64)
-        v = np.floor(float(c.fy) * pc[:, 1] / zs + float(c.cy)).astype(np.int64)
-        inside = (z > c.near) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
-        d = np.zeros(len(samples))
-        d[inside] = f.depth[v[inside], u[inside]]
-        seen |= inside & (d > 0) & (np.abs(z - d) <= 0.02 + 0.02 * z)
-    return seen
-
-
-class _Evaluator:
-    """The evaluation of a map against the scene's ground truth (SPEC 9), set up once per run."""
-
-    def __init__(self, config: ExperimentConfig, scene, pc):
-        from ..groundtruth import surface_distance
-
-        self.path = np.asarray(scene.path, np.float64)
-        self.pc = pc
-        self.sigma_hat = config.evaluation.sigma_hat
-        self.d_hat = surface_distance(scene, self.path, include_floor=not config.policy.floor_rule)
-        self.samples = _coverage_samples(scene, self.path, config.protocol.coverage_radius)
-
-    def obstacles(self, g: Gaussians):
-        from ..risk import obstacle_mask
-
-        return obstacle_mask(g, self.pc.floor_height, margin=self.pc.floor_margin, min_opacity=self.pc.min_opacity)
-
-    def __call__(self, g: Gaussians, frames) -> dict:
-        from ..metrics import closest_distance, path_w2
-        from ..risk import path_risk
-
-        obst = self.obstacles(g)
-        spread = g.covariances() if g.is_anisotropic else g.sigmas
-        alpha, index = path_risk(self.path, g.means, spread, self.pc.eps, obstacle_mask=obst)
-        mu, sigma = closest_distance(self.path, g.means, spread, self.pc.eps, obstacle_mask=obst)
-        per, mean, joint = path_w2(mu, sigma, self.d_hat, self.sigma_hat)
-        cov = surface_coverage(self.samples, frames)
-        return {
-            "alpha": np.asarray(alpha, np.float64).tolist(),
-            "closest": np.asarray(index).astype(int).tolist(),
-            "mu": np.asarray(mu, np.float64).tolist(),
-            "sigma": np.asarray(sigma, np.float64).tolist(),
-            "w2": np.asarray(per, np.float64).tolist(),
-            "w2_mean": float(mean),
-            "w2_joint": float(joint),
-            "num_gaussians": int(np.asarray(g.active_bool).sum()),
-            "obstacle_gaussians": int(np.asarray(obst).sum()),
-            "coverage": float(cov.mean()) if len(cov) else float("nan"),
-        }
-
-
 # --------------------------------------------------------------------------------- the run
 class _Run:
     """The state of one run while it steps: scene, renderer, mapper, evaluator, output directory."""
@@ -213,7 +126,7 @@ class _Run:
         self.scene = build_scene(config)
         self.pc = config.policy.policy_config(self.scene.floor_height)
         self.total = config.protocol.num_steps
-        self.evaluate = _Evaluator(config, self.scene, self.pc)
+        self.evaluate = Evaluator(config, self.scene, self.pc)
         self.mapper: Mapper | None = None
         self._gt = None
 
