@@ -4,7 +4,8 @@ Modules, in the one-way order in which they import each other (each only imports
 it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
 types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``config``, ``scenes``,
 ``ply``, ``render``, ``metrics``, ``groundtruth``, ``frames``, ``fisher``, ``mapping``,
-``policies``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher -> policies.
+``policies``, ``experiment``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher ->
+policies -> experiment.
 
 The stage modules are importable as ``raem_jax.<module>``; the names most used are re-exported
 here. ``raem_jax.render`` is the function; its package is ``raem_jax.render`` in ``sys.modules``
