@@ -90,7 +90,8 @@ def check_number(fn: str, name: str, value, *, lo=None, hi=None, lo_open=False, 
 def atomic_write(path, write: Callable[[str], None], *, make_parents: bool = True) -> None:
     """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place.
 
-    A reader never sees a half-written file, and a failed write leaves no temporary file. The
+    A reader never sees a half-written file (the data is synced before the rename), and a failed
+    write leaves no temporary file. The
     file gets the permissions of a plain ``open`` (the umask's). With ``make_parents=False`` a
     missing folder is a :class:`MissingFileError` naming it.
     """
@@ -104,6 +105,11 @@ def atomic_write(path, write: Callable[[str], None], *, make_parents: bool = Tru
     os.close(fd)
     try:
         write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # on disk before it takes the name
+        finally:
+            os.close(fd)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)

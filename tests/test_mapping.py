@@ -372,7 +372,7 @@ def test_config_from_toml_is_strict():
     assert (cfg.iterations, cfg.lr_means, cfg.window, cfg.depth_weight) == (30, 1e-3, 2, 0.5)
     with pytest.raises(ConfigError, match="itertions"):
         load_config(MappingConfig, "itertions = 30\n")
-    with pytest.raises(ConfigError, match="lr_rgb must be positive"):
+    with pytest.raises(ConfigError, match="lr_rgb must be a finite number > 0"):
         load_config(MappingConfig, "lr_rgb = -1.0\n")
     with pytest.raises(ConfigError, match="min_opacity"):
         load_config(MappingConfig, "min_opacity = 1.5\n")

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .. import config as _config
 from ..mapping import MappingConfig
-from ..policies import POLICIES, PolicyConfig
+from ..policies import PolicyConfig, policy_names
 
 __all__ = [
     "CaptureConfig",
@@ -161,8 +161,8 @@ def _policy_fields():
 
 def _policy_post_init(self):
     for name in (self.name, self.stage1):
-        if name is not None and name not in POLICIES:
-            raise ValueError(f"policy: unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+        if name is not None and name not in policy_names():
+            raise ValueError(f"policy: unknown policy {name!r}; choose one of {', '.join(policy_names())}")
     self.policy_config(None)  # PolicyConfig's own checks
 
 

@@ -92,9 +92,8 @@ class Evaluator:
         from ..risk import path_risk
 
         obst = self.obstacles(g)
-        spread = g.covariances() if g.is_anisotropic else g.sigmas
-        alpha, index = path_risk(self.path, g.means, spread, self.pc.eps, obstacle_mask=obst)
-        mu, sigma = closest_distance(self.path, g.means, spread, self.pc.eps, obstacle_mask=obst)
+        alpha, index = path_risk(self.path, g, self.pc.eps, obstacle_mask=obst)  # covariances when anisotropic
+        mu, sigma = closest_distance(self.path, g, self.pc.eps, obstacle_mask=obst)
         per, mean, joint = path_w2(mu, sigma, self.d_hat, self.sigma_hat)
         cov = surface_coverage(self.samples, frames)
         return {

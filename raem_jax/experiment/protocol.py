@@ -47,7 +47,7 @@ from ..frames import Frame, camera_to_dict, write_frame
 from ..gaussians import Gaussians
 from ..mapping import Mapper
 from ..ply import save_ply
-from ..policies import _MASKED, policy_mask
+from ..policies import get_policy, policy_mask
 from . import plots, rundir
 from .config import ExperimentConfig, ProtocolConfig, stage1_policy
 from .evaluation import Evaluator
@@ -107,7 +107,7 @@ def stage1_key(config: ExperimentConfig) -> str:
     """
     name = stage1_policy(config)
     pol = dataclasses.replace(config.policy, name=name, stage1=None)
-    if name not in _MASKED:
+    if not get_policy(name).masked:
         pol = dataclasses.replace(pol, beta1=0.2, beta2=1.0, radius=1.0)
     d = ProtocolConfig()
     prot = dataclasses.replace(
@@ -262,7 +262,7 @@ class _Run:
                 self.out / "plots" / "uncertainty" / f"step_{step:03d}.png", before, after, frame.rgb,
                 title=f"step {step} (stage {stage}, {name}): the chosen view",
             )
-        masked = name in _MASKED
+        masked = get_policy(name).masked
         paper = dataclasses.replace(self.pc, beta1=PAPER_BETA1, beta2=PAPER_BETA2)
         paper_mask = int(np.asarray(policy_mask("raem_fisherrf", g, self.scene.path, paper)).sum())
         wall["total"] = time.perf_counter() - t0
@@ -356,7 +356,7 @@ class _Run:
     def _plots(self, g: Gaussians, records: list[dict], metrics: dict) -> None:
         title = f"{self.scene.name}, {self.config.policy.name} (stage 1: {metrics['stage1_policy']})"
         plots.plot_risk(self.out / "plots" / "risk.png", metrics["alpha"], metrics["mu"], metrics["d_hat"], eps=self.pc.eps, title=title)
-        name = self.config.policy.name if self.config.policy.name in _MASKED else "raem_fisherrf"
+        name = self.config.policy.name if get_policy(self.config.policy.name).masked else "raem_fisherrf"
         mask = policy_mask(name, g, self.scene.path, self.pc)
         act = np.asarray(g.active_bool)
         obst = np.asarray(self.evaluate.obstacles(g))

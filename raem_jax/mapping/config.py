@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import math
+
+from .._checks import check_number, check_positive_int
 
 __all__ = ["MappingConfig"]
 
@@ -43,23 +44,17 @@ class MappingConfig:
     capacity_headroom: float = 1.5
 
     def __post_init__(self):
-        for name in ("iterations", "window", "stride"):
-            v = getattr(self, name)
-            low = 0 if name in ("iterations", "window") else 1
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"MappingConfig.{name} must be an integer >= {low}, got {v!r}")
-        for name in ("depth_weight", "lr_means", "lr_rgb", "lr_logit_opacities", "lr_log_scales", "adam_eps",
-                     "silhouette_threshold", "depth_error_factor", "min_opacity", "pair_headroom", "capacity_headroom"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"MappingConfig.{name} must be a finite number, got {v!r}")
-            if v < 0 or (v == 0 and name.startswith("lr_")):
-                raise ValueError(f"MappingConfig.{name} must be {'positive' if name.startswith('lr_') else 'non-negative'}, got {v!r}")
-        if not 0 < self.min_opacity < 1:
-            raise ValueError(f"MappingConfig.min_opacity must lie in (0, 1), got {self.min_opacity!r}")
+        fn = "MappingConfig"
+        for name in ("iterations", "window"):
+            check_positive_int(fn, name, getattr(self, name), minimum=0)
+        check_positive_int(fn, "stride", self.stride)
+        for name in ("lr_means", "lr_rgb", "lr_logit_opacities", "lr_log_scales", "adam_eps"):
+            check_number(fn, name, getattr(self, name), lo=0.0, lo_open=True)
+        for name in ("depth_weight", "silhouette_threshold", "depth_error_factor"):
+            check_number(fn, name, getattr(self, name), lo=0.0)
+        check_number(fn, "min_opacity", self.min_opacity, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
         for name in ("pair_headroom", "capacity_headroom"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"MappingConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+            check_number(fn, name, getattr(self, name), lo=1.0)
 
     def learning_rates(self) -> dict[str, float]:
         """Adam's learning rate per trainable field of :class:`~raem_jax.Gaussians`."""
