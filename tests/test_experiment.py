@@ -263,7 +263,7 @@ def test_shipped_configs_load():
         ({"protocol": {"initial_views": [[0, 0, 1, 1, 1]]}}, r"initial_views\[0\]: expected 6 values"),
         ({"policy": {"name": "fisher"}}, "unknown policy 'fisher'"),
         ({"policy": {"stage1": "nope"}}, "unknown policy 'nope'"),
-        ({"policy": {"eps": 1.5}}, "eps must lie in"),
+        ({"policy": {"eps": 1.5}}, r"eps must be a finite number in \(0, 1\)"),
         ({"scene": {"name": "default", "mesh": "room.obj"}}, "either name"),
         ({"scene": {"mesh": "room.obj"}}, "needs a path file"),
         ({"scene": {"up": "y"}}, "apply to a mesh only"),
