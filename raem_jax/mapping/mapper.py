@@ -10,10 +10,12 @@
 3. *prune*: deactivate Gaussians with opacity below ``config.min_opacity``.
 
 Capacities grow in power-of-two buckets (:meth:`Gaussians.append`), at least
-``config.capacity_headroom`` times the Gaussians when the map outgrows one, so one compiled step
-serves a bucket over several views (windows are padded to a fixed size). The renders' pair table is sized per bucket from every captured view with
-``config.pair_headroom`` and resized only when the views come to need more than it holds: when a fit reports truncated tiles, the table is
-doubled and the view refitted from the map before it. Nothing of the mapper changes until a view
+``config.capacity_headroom`` times the Gaussians when the map outgrows one, and windows are padded
+to a fixed size, so one compiled step serves a bucket over several views. The renders' pair table
+is sized per bucket from every captured view with ``config.pair_headroom`` and resized only when
+the views come to need more than it holds; a fit that still reports truncated tiles (its
+Gaussians moved or grew past the headroom) is redone from the map before it with a doubled table.
+Nothing of the mapper changes until a view
 has been fitted: a bad frame or a non-finite loss raises and leaves the state as it was.
 """
 
