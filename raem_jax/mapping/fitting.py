@@ -82,14 +82,23 @@ def loss_terms(g: Gaussians, window: Window, pair_capacity: int) -> tuple[Array,
     """The weighted color and depth L1 sums over the window's views, and the truncated tiles of their renders.
 
     The views are rendered one after another (``lax.map``), not batched with ``vmap``: the
-    gradient of a batched render was slower on the CPU backend (``docs/benchmarks.md``).
+    gradient of a batched render was slower on the CPU backend (``docs/benchmarks.md``). A
+    padding slot (weight 0) is not rendered at all (``lax.cond``): its terms are exactly 0.
     """
 
-    def one(view):
+    def terms(view):
         out = render(g, view.cameras, pair_capacity=pair_capacity)
         l_rgb = jnp.sum(jnp.abs(out.rgb - view.rgb))
         l_depth = jnp.sum(view.valid * jnp.abs(out.depth - view.depth))
-        return view.weight * l_rgb, view.weight * l_depth, out.overflow
+        return l_rgb, l_depth, out.overflow
+
+    def padding(view):
+        zero = jnp.zeros((), g.dtype)
+        return zero, zero, jnp.zeros((), jnp.int32)
+
+    def one(view):
+        l_rgb, l_depth, overflow = jax.lax.cond(view.weight > 0, terms, padding, view)
+        return view.weight * l_rgb, view.weight * l_depth, overflow
 
     l_rgb, l_depth, overflow = jax.lax.map(one, window)
     return jnp.sum(l_rgb), jnp.sum(l_depth), jnp.sum(overflow)
