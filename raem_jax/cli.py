@@ -1,4 +1,4 @@
-"""The ``raem`` command line: ``raem run``, ``raem demo``, ``raem risk`` (argparse subcommands).
+"""The ``raem`` command line: ``raem run``, ``demo``, ``risk``, ``sweep`` (argparse subcommands).
 
 - ``raem run CONFIG [--out DIR] [--set key=value ...] [--force] [--stage1-from DIR]`` runs the
   staged experiment of SPEC 9 (:func:`raem_jax.experiment.run_experiment`) into a run directory
@@ -7,6 +7,8 @@
   on the default scene for FisherRF and RaEM-FisherRF, sharing one stage 1, then the W2 table of
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
   a few dozen hand-placed Gaussians (no rendering, no fitting).
+- ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N]`` runs a sweep file
+  (:mod:`raem_jax.sweep`).
 - ``raem risk MAP.ply --path PATH.csv`` prints the risk table (alpha_k, the AV@R-closest Gaussian,
   r_mask, the masked count) of a 3DGS PLY made by any tool, anisotropic covariances included.
 
@@ -48,10 +50,10 @@ def _version() -> str:
 class Progress:
     """Progress of a run on ``stream``: one bar rewritten in place on a terminal, plain lines otherwise."""
 
-    def __init__(self, stream=None, *, label: str = "", width: int = 24):
+    def __init__(self, stream=None, *, label: str = "", width: int = 24, unit: str = "step"):
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.label, self.width, self.t0 = label, width, time.perf_counter()
+        self.label, self.width, self.unit, self.t0 = label, width, unit, time.perf_counter()
         self._open = False
 
     def __call__(self, step: int, total: int, phase: str, detail: str | None = None) -> None:
@@ -62,10 +64,10 @@ class Progress:
             filled = round(self.width * step / max(total, 1))
             bar = "#" * filled + "-" * (self.width - filled)
             more = f": {detail}" if detail else ""
-            self.stream.write(f"\r\x1b[K{head}[{bar}] step {min(step, total)}/{total} {phase}{more} ({t:.0f} s)")
+            self.stream.write(f"\r\x1b[K{head}[{bar}] {self.unit} {min(step, total)}/{total} {phase}{more} ({t:.0f} s)")
             self._open = True
         elif detail is None:
-            self.stream.write(f"{head}step {min(step, total)}/{total}: {phase} ({t:.0f} s)\n")
+            self.stream.write(f"{head}{self.unit} {min(step, total)}/{total}: {phase} ({t:.0f} s)\n")
         self.stream.flush()
 
     def close(self) -> None:
@@ -268,6 +270,40 @@ def _risk(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ raem sweep
+def _sweep(args: argparse.Namespace) -> int:
+    from .sweep import load_sweep, run_sweep
+
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.address is not None and args.backend != "ray":
+        raise ValueError("--address applies to --backend ray only")
+    if args.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ValueError("--backend ray needs ray: pip install 'raem_jax[ray]'") from None
+    sweep = load_sweep(args.sweep)
+    out = Path(args.out) if args.out else Path("results") / Path(args.sweep).stem
+    _check_out(out)
+    bar = Progress(label=f"raem sweep {out}", unit="run")
+    try:
+        rows = run_sweep(sweep, out, backend=args.backend, jobs=args.jobs, address=args.address, force=args.force, progress=bar)
+    finally:
+        bar.close()
+    width = max(len(r["run"]) for r in rows)
+    print(f"{'run':<{width}} {'status':>8} {'W2 mean':>9} {'W2 joint':>9} {'wall [s]':>9}")
+    for r in rows:
+        w2m, w2j, wall = (r.get(k) for k in ("w2_mean", "w2_joint", "wall_s"))
+        cells = [_num(x) if isinstance(x, (float, str)) else "-" for x in (w2m, w2j)]
+        print(f"{r['run']:<{width}} {r['status']:>8} {cells[0]:>9} {cells[1]:>9} {wall if wall is None else f'{wall:.0f}':>9}")
+    failed = [r for r in rows if r["status"] == "failed"]
+    for r in failed:
+        print(f"failed: {r['run']}: {r['error']}")
+    print(f"{len(rows) - len(failed)} of {len(rows)} runs finished; summary: {out / 'sweep.csv'}, {out / 'sweep.json'}")
+    return 1 if failed else 0
+
+
 # ------------------------------------------------------------------------------------ parser
 def _finite_float(text: str) -> float:
     try:
@@ -282,7 +318,7 @@ def _finite_float(text: str) -> float:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raem", description="Risk-aware active view acquisition (RaEM + FisherRF) on Gaussian maps.")
     parser.add_argument("--version", action="version", version=f"raem {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk,sweep}")
 
     run = sub.add_parser("run", help="run the staged experiment of a config (SPEC 9) into a run directory",
                          description="Run the staged risk-aware NBV experiment of CONFIG into a run directory; "
@@ -320,6 +356,18 @@ def _parser() -> argparse.ArgumentParser:
     risk.add_argument("--floor-margin", type=_finite_float, default=0.05, help="floor margin in meters (default 0.05)")
     risk.add_argument("--min-opacity", type=_finite_float, default=0.0, help="minimum opacity of an obstacle Gaussian (default 0: off)")
     risk.set_defaults(func=_risk)
+
+    sweep = sub.add_parser("sweep", help="run a sweep file's runs (grid, zip, variants) on a local pool or on Ray",
+                           description="Run every run of SWEEP into DIR/<run name>/: finished runs are skipped, runs "
+                           "sharing a stage 1 compute it once, a failing run is recorded and the sweep goes on; "
+                           "DIR/sweep.csv and DIR/sweep.json summarize. See docs/sweeps.md.")
+    sweep.add_argument("sweep", metavar="SWEEP", help="sweep file (TOML), e.g. experiments/sweeps/table1.toml")
+    sweep.add_argument("--out", metavar="DIR", help="output directory (default results/<sweep name>)")
+    sweep.add_argument("--backend", choices=("local", "ray"), default="local", help="local: a process pool (default); ray: Ray tasks")
+    sweep.add_argument("--address", metavar="ADDRESS", help="(ray) the cluster to connect to, e.g. ray://head:10001 (default: a local Ray instance)")
+    sweep.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
+    sweep.add_argument("--force", action="store_true", help="start afresh a run directory that holds a run of another config")
+    sweep.set_defaults(func=_sweep)
     return parser
 
 

@@ -1,0 +1,532 @@
+"""Sweeps (SPEC 9, 11): many experiment runs from one base config, on a local pool or on Ray.
+
+A sweep file names a base config and the axes that vary::
+
+    base = "../configs/cpu.toml"            # relative to the sweep file, or absolute
+    [set]                                    # optional: one value for every run (not in run names)
+    "protocol.stage2_views" = 3
+    [grid]                                   # every combination
+    "scene.name" = ["default", "office"]
+    seed = [0, 1, 2]
+    [zip]                                    # optional: advanced together, crossed with the grid
+    "policy.beta1" = [0.5, 1.0]
+    "policy.beta2" = [1.0, 0.5]
+    [[variants]]                             # optional: alternatives, crossed with grid and zip
+    "policy.name" = "uniform_radius"
+    "policy.radius" = 0.5
+    [[variants]]
+    "policy.name" = "expected_distance"
+
+With grid axes ``G_1 .. G_a`` (lengths ``g_i``), zip axes of common length ``z`` and ``v``
+variants the sweep has ``g_1 ... g_a * z * v`` runs (a missing block counts as 1). Each run is
+the base config with ``[set]`` and its values set (``--set key=value`` of ``raem run``); every run's config is
+loaded strictly by :func:`load_sweep`, so an unknown key or a bad value is an error naming it
+before any run starts. A run's name lists its values, e.g. ``scene=office,policy=fisherrf,seed=1``
+(a key is shortened to its last part, ``x.name`` to ``x``, where that stays unambiguous).
+
+:func:`run_sweep` runs them into ``out_dir/<run name>/`` (one run directory each, SPEC 11):
+
+- a run whose directory holds its finished run (same ``config.toml``, a ``metrics.json``) is
+  skipped; an unfinished one resumes after its last finished step;
+- runs with equal :func:`~raem_jax.experiment.stage1_key` compute stage 1 once: the first runs
+  fully and the others start from its saved stage 1 (``stage1_from``), which
+  :func:`~raem_jax.experiment.run_experiment` guarantees equals running it again. Groups run in
+  parallel, the runs of a group in parallel once the first has finished; when the first fails
+  before finishing stage 1, the others run stage 1 themselves;
+- a run that fails is recorded (its error in the summary, its traceback in
+  ``out_dir/errors/<run>.txt``) and the sweep goes on;
+- the summary, ``out_dir/sweep.json`` and ``out_dir/sweep.csv`` (one row per run: status, W2
+  mean and joint, wall time, empty-mask steps, error), is rewritten atomically after every run.
+
+Backends: ``"local"``, a process pool of ``jobs`` workers (``spawn``: JAX is not fork-safe), and
+``"ray"``, ``ray.remote`` tasks on the cluster at ``address`` or on a local Ray instance (the
+optional extra ``raem_jax[ray]``). Workers run with the caller's ``jax_enable_x64``; runs are
+deterministic on the CPU, so both backends give bitwise the same metrics.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import csv
+import dataclasses
+import io
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import re
+import sys
+import time
+import tomllib
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+from . import config as _config
+from .experiment import ExperimentConfig, load_experiment_config, run_experiment, stage1_key
+from .experiment.rundir import atomic_write_text
+
+__all__ = ["Sweep", "SweepError", "SweepRun", "load_sweep", "run_sweep"]
+
+#: The summary files a sweep writes into its output directory.
+SUMMARY_JSON, SUMMARY_CSV, ERRORS_DIR = "sweep.json", "sweep.csv", "errors"
+BACKENDS = ("local", "ray")
+#: Columns of ``sweep.csv``.
+CSV_COLUMNS = (
+    "run", "status", "scene", "policy", "seed", "w2_mean", "w2_joint", "wall_s",
+    "mask_empty_steps", "stage2_steps", "stage1_from", "error",
+)
+
+
+class SweepError(ValueError):
+    """A sweep that cannot run: a malformed sweep file, a bad axis, an unknown config key, a bad backend."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRun:
+    """One run of a sweep: its name (its directory's), its values, its ``--set`` overrides and its config."""
+
+    name: str
+    values: tuple[tuple[str, object], ...]
+    overrides: tuple[str, ...]
+    config: ExperimentConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """An expanded sweep: where it came from, its base config file and its runs in file order."""
+
+    path: Path | None
+    base: Path
+    runs: tuple[SweepRun, ...]
+
+    def run(self, name: str) -> SweepRun:
+        """The run called ``name``."""
+        for r in self.runs:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+
+# ------------------------------------------------------------------------------------ expansion
+def _literal(v) -> str:
+    """``v`` as a TOML value (what ``--set key=value`` reads back)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_literal(x) for x in v) + "]"
+    raise SweepError(f"cannot use {type(v).__name__} {v!r} as a config value")
+
+
+def _text(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "-".join(_text(x) for x in v)
+    return str(v)
+
+
+def _flatten(table: Mapping, where: str, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` as ``{"a.b": 1}`` (unquoted dotted keys in TOML nest)."""
+    out = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, where, f"{key}."))
+        else:
+            out[key] = v
+    return out
+
+
+def _axis_lists(table, block: str) -> dict:
+    if not isinstance(table, Mapping):
+        raise SweepError(f"[{block}]: expected a table of key = [values]")
+    axes = _flatten(table, block)
+    for key, values in axes.items():
+        if not isinstance(values, list) or not values:
+            raise SweepError(f"{block}.{key}: expected a non-empty list of values, got {values!r}")
+    return axes
+
+
+def _short_names(keys: Sequence[str]) -> dict[str, str]:
+    """Each dotted key's short form in run names: its last part (``x.name``: ``x``), unless two keys share it."""
+    short = {}
+    for k in keys:
+        parts = k.split(".")
+        short[k] = parts[-2] if parts[-1] == "name" and len(parts) > 1 else parts[-1]
+    counts: dict[str, int] = {}
+    for s in short.values():
+        counts[s] = counts.get(s, 0) + 1
+    return {k: (s if counts[s] == 1 else k) for k, s in short.items()}
+
+
+def _run_name(values, short) -> str:
+    name = ",".join(f"{short[k]}={_text(v)}" for k, v in values) or "base"
+    return re.sub(r"[^A-Za-z0-9._=,+-]", "_", name)
+
+
+def load_sweep(source) -> Sweep:
+    """Expand a sweep file into its runs, each with its config loaded strictly.
+
+    Arguments:
+        source: the sweep file (TOML, see the module docstring).
+
+    Returns:
+        The :class:`Sweep`. Raises :class:`SweepError` naming the problem: a top-level key other
+        than ``base``, ``set``, ``grid``, ``zip`` and ``variants``; an axis that is not a non-empty list;
+        zip lists of unequal lengths; a key set twice; an unknown config key or a bad value in any
+        run (with the run's name); an unknown procedural scene; two runs of the same config.
+    """
+    path = Path(source)
+    if not path.is_file():
+        raise SweepError(f"sweep file not found: {path}")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SweepError(f"{path}: not valid TOML: {e}") from None
+    unknown = sorted(set(doc) - {"base", "set", "grid", "zip", "variants"})
+    if unknown:
+        raise SweepError(f"{path}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; "
+                         "a sweep file holds base, [set], [grid], [zip] and [[variants]]")
+    if not isinstance(doc.get("base"), str):
+        raise SweepError(f"{path}: base must name the base config file (base = \"../configs/cpu.toml\")")
+    base = Path(doc["base"])
+    base = (base if base.is_absolute() else path.parent / base).resolve()
+    if not base.is_file():
+        raise SweepError(f"{path}: base config not found: {base}")
+
+    fixed = doc.get("set", {})
+    if not isinstance(fixed, Mapping):
+        raise SweepError(f"{path}: [set] must be a table of key = value")
+    fixed = _flatten(fixed, "set")
+    grid = _axis_lists(doc.get("grid", {}), "grid")
+    zipped = _axis_lists(doc.get("zip", {}), "zip")
+    lengths = {k: len(v) for k, v in zipped.items()}
+    if len(set(lengths.values())) > 1:
+        raise SweepError(f"{path}: [zip] lists must have equal lengths, got {', '.join(f'{k}: {n}' for k, n in lengths.items())}")
+    variants = doc.get("variants", [])
+    if not isinstance(variants, list) or not all(isinstance(v, Mapping) for v in variants):
+        raise SweepError(f"{path}: variants must be an array of tables ([[variants]])")
+    variants = [_flatten(v, "variants") for v in variants]
+    seen = {}
+    for block, keys in (("set", list(fixed)), ("grid", list(grid)), ("zip", list(zipped)), *((f"variants[{i}]", list(v)) for i, v in enumerate(variants))):
+        for k in keys:
+            if k in seen and not (block.startswith("variants") and seen[k].startswith("variants")):
+                raise SweepError(f"{path}: key {k!r} is set in both {seen[k]} and {block}")
+            seen.setdefault(k, block)
+    all_keys = list(dict.fromkeys([*grid, *zipped, *(k for v in variants for k in v)]))
+    short = _short_names(all_keys)
+    zip_rows = [list(zip(zipped, row)) for row in zip(*zipped.values())] if zipped else [[]]
+    grid_rows = [list(zip(grid, row)) for row in itertools.product(*grid.values())]
+    variant_rows = [list(v.items()) for v in variants] or [[]]
+
+    from .scenes import suite
+
+    runs, names, texts = [], {}, {}
+    for g, z, v in itertools.product(grid_rows, zip_rows, variant_rows):
+        values = tuple(g + z + v)
+        name = _run_name(values, short)
+        overrides = tuple(f"{k}={_literal(x)}" for k, x in (*fixed.items(), *values))
+        try:
+            config = load_experiment_config(base, overrides)
+        except ValueError as e:
+            raise SweepError(f"{path}: run {name}: {e}") from None
+        if config.scene.mesh is None and config.scene.name not in suite():
+            raise SweepError(f"{path}: run {name}: scene.name: unknown procedural scene {config.scene.name!r}; choose one of {', '.join(suite())}")
+        if name in names:
+            raise SweepError(f"{path}: two runs are both named {name!r}; give the values distinct spellings")
+        text = _config.dump_config(config)
+        if text in texts:
+            raise SweepError(f"{path}: runs {texts[text]} and {name} have the same config")
+        names[name], texts[text] = True, name
+        runs.append(SweepRun(name, values, overrides, config))
+    return Sweep(path.resolve(), base, tuple(runs))
+
+
+# ------------------------------------------------------------------------------------ the worker
+def _execute(task: dict) -> dict:
+    """Run one task in a worker (process pool or Ray); never raises for a failing run.
+
+    ``task``: ``name``, ``config`` (TOML text), ``out``, ``stage1_from`` (a path or None), ``force``,
+    ``x64`` (the caller's ``jax_enable_x64``, or None). Returns the summary row's run fields, or
+    ``status = "failed"`` with ``error`` (one line) and ``traceback``.
+    """
+    t0 = time.perf_counter()
+    try:
+        if task.get("x64") is not None:
+            import jax
+
+            jax.config.update("jax_enable_x64", bool(task["x64"]))
+        config = load_experiment_config(tomllib.loads(task["config"]))
+        results = run_experiment(config, task["out"], force=task["force"], stage1_from=task["stage1_from"])
+        return {"status": "ok", **_metrics_fields(results.metrics), "wall_s": time.perf_counter() - t0}
+    except Exception as e:  # the sweep records it and goes on
+        return {
+            "status": "failed",
+            "error": f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__,
+            "traceback": traceback.format_exc(),
+            "wall_s": time.perf_counter() - t0,
+        }
+
+
+def _metrics_fields(m: Mapping) -> dict:
+    return {
+        "scene": m.get("scene"),
+        "policy": m.get("policy"),
+        "seed": m.get("seed"),
+        "w2_mean": m.get("w2_mean"),
+        "w2_joint": m.get("w2_joint"),
+        "mask_empty_steps": list(m.get("mask_empty_steps", [])),
+        "stage2_steps": len(m.get("mask_sizes_stage2", [])),
+    }
+
+
+# ------------------------------------------------------------------------------------ backends
+class _LocalBackend:
+    """A process pool (spawn) of ``jobs`` workers, or a given executor."""
+
+    def __init__(self, jobs: int, executor=None):
+        self.jobs, self.own = jobs, executor is None
+        self.executor = executor or self._pool()
+
+    def _pool(self):
+        return concurrent.futures.ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, task):
+        try:
+            return self.executor.submit(_execute, task)
+        except concurrent.futures.process.BrokenProcessPool:
+            if not self.own:
+                raise
+            self.executor = self._pool()  # a worker died (a crash, out of memory): start a fresh pool
+            return self.executor.submit(_execute, task)
+
+    def wait(self, handles):
+        done, _ = concurrent.futures.wait(handles, return_when=concurrent.futures.FIRST_COMPLETED)
+        return list(done)
+
+    def result(self, handle) -> dict:
+        try:
+            return handle.result()
+        except Exception as e:  # the worker process died
+            return {"status": "failed", "error": f"worker failed: {type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+
+    def close(self, wait: bool = True):
+        if self.own:
+            self.executor.shutdown(wait=wait, cancel_futures=True)
+
+
+class _RayBackend:
+    """``ray.remote`` tasks on the cluster at ``address``, or on a local Ray instance."""
+
+    def __init__(self, address: str | None):
+        try:
+            import ray
+        except ImportError:
+            raise SweepError("the ray backend needs ray: pip install 'raem_jax[ray]'") from None
+        self.ray = ray
+        self.own = not ray.is_initialized()
+        if self.own:
+            ray.init(address=address, include_dashboard=False) if address else ray.init(include_dashboard=False)
+        self.remote = ray.remote(num_cpus=1, max_retries=0)(_execute)
+
+    def submit(self, task):
+        return self.remote.remote(task)
+
+    def wait(self, handles):
+        done, _ = self.ray.wait(list(handles), num_returns=1)
+        return done
+
+    def result(self, handle) -> dict:
+        try:
+            return self.ray.get(handle)
+        except Exception as e:  # the task's worker died
+            return {"status": "failed", "error": f"ray task failed: {type(e).__name__}: {e}".splitlines()[0], "traceback": traceback.format_exc()}
+
+    def close(self, wait: bool = True):
+        if self.own:
+            self.ray.shutdown()
+
+
+# ------------------------------------------------------------------------------------ the sweep
+def _finished(run_dir: Path, config_text: str) -> dict | None:
+    """The metrics of a finished run of ``config_text`` in ``run_dir``, else None."""
+    try:
+        if (run_dir / "config.toml").read_text() != config_text:
+            return None
+        return json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _has_stage1(run_dir: Path, config: ExperimentConfig, config_text: str) -> bool:
+    """Whether ``run_dir`` holds a run of ``config_text`` whose stage 1 is finished (a stage-1 source)."""
+    from .experiment import rundir
+
+    try:
+        if (run_dir / rundir.CONFIG_FILE).read_text() != config_text or not rundir.state_path(run_dir, None).is_file():
+            return False
+        return len(rundir.read_steps(run_dir)) >= config.protocol.stage1_views + 1
+    except (OSError, ValueError):
+        return False
+
+
+def _csv_text(rows: Sequence[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for r in rows:
+        out = []
+        for c in CSV_COLUMNS:
+            v = r.get(c)
+            if c == "mask_empty_steps" and v is not None:
+                v = ";".join(str(s) for s in v)
+            elif isinstance(v, float):
+                v = "" if not math.isfinite(v) else repr(v)
+            out.append("" if v is None else v)
+        w.writerow(out)
+    return buf.getvalue()
+
+
+def run_sweep(
+    sweep: Sweep | str | os.PathLike,
+    out_dir,
+    *,
+    backend: str = "local",
+    jobs: int = 1,
+    address: str | None = None,
+    force: bool = False,
+    executor: concurrent.futures.Executor | None = None,
+    progress: Callable[..., None] | None = None,
+) -> list[dict]:
+    """Run every run of ``sweep`` into ``out_dir/<run name>/``, skipping finished runs.
+
+    Arguments:
+        sweep: a :class:`Sweep` or a sweep file (:func:`load_sweep`).
+        out_dir: the sweep's output directory (run directories, ``sweep.json``, ``sweep.csv``, ``errors/``).
+        backend: ``"local"`` (a spawn process pool) or ``"ray"``.
+        jobs: at most this many runs at once (the local pool's size).
+        address: the Ray cluster to connect to (``ray`` only; None: a local instance, or the one
+            this process has already started with ``ray.init``).
+        force: passed to :func:`~raem_jax.experiment.run_experiment`: a run directory holding a
+            run of another config is started afresh instead of failing.
+        executor: a ``concurrent.futures`` executor to submit to instead of a fresh pool
+            (``local`` only; e.g. to keep compiled workers warm across sweeps).
+        progress: called as ``progress(done, total, phase)`` once before the first run and after each run.
+
+    Returns:
+        One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
+        ``skipped`` = finished earlier, ``failed``), ``scene``, ``policy``, ``seed``, ``w2_mean``,
+        ``w2_joint``, ``wall_s``, ``mask_empty_steps``, ``stage2_steps``, ``stage1_from`` (the run
+        whose stage 1 it started from), ``error``. Raises :class:`SweepError` for bad arguments,
+        before any run.
+    """
+    if not isinstance(sweep, Sweep):
+        sweep = load_sweep(sweep)
+    if backend not in BACKENDS:
+        raise SweepError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise SweepError(f"jobs must be a positive integer, got {jobs!r}")
+    if address is not None and backend != "ray":
+        raise SweepError("address applies to the ray backend only")
+    if executor is not None and backend != "local":
+        raise SweepError("executor applies to the local backend only")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"output {out} exists and is not a directory")
+    progress = progress or (lambda done, total, phase: None)
+    t0 = time.perf_counter()
+
+    texts = {r.name: _config.dump_config(r.config) for r in sweep.runs}
+    rows = {
+        r.name: {"run": r.name, "status": "pending", "scene": r.config.scene.name or Path(r.config.scene.mesh).stem,
+                 "policy": r.config.policy.name, "seed": r.config.seed, "stage1_from": None, "error": None}
+        for r in sweep.runs
+    }
+    for r in sweep.runs:
+        m = _finished(out / r.name, texts[r.name])
+        if m is not None:
+            rows[r.name].update(status="skipped", **_metrics_fields(m), wall_s=(m.get("wall_s") or {}).get("run"))
+
+    def write_summary():
+        ordered = [rows[r.name] for r in sweep.runs]
+        doc = {"sweep": str(sweep.path) if sweep.path else None, "base": str(sweep.base),
+               "wall_s": time.perf_counter() - t0, "runs": ordered}
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / SUMMARY_JSON, json.dumps(doc, indent=1, allow_nan=False, default=str) + "\n")
+        atomic_write_text(out / SUMMARY_CSV, _csv_text(ordered))
+
+    # groups of one stage 1, in order of first appearance; each group's stage-1 source
+    groups: dict[str, list[SweepRun]] = {}
+    for r in sweep.runs:
+        groups.setdefault(stage1_key(r.config), []).append(r)
+    source: dict[str, str | None] = {}
+    for key, members in groups.items():
+        source[key] = next((m.name for m in members if _has_stage1(out / m.name, m.config, texts[m.name])), None)
+
+    pending = {key: [m for m in members if rows[m.name]["status"] == "pending"] for key, members in groups.items()}
+    total = len(sweep.runs)
+    done = sum(row["status"] == "skipped" for row in rows.values())
+    write_summary()
+    progress(done, total, f"{total} runs, {done} finished earlier, {len(groups)} stage-1 groups ({backend}, {jobs} at once)")
+    if done == total:
+        return [rows[r.name] for r in sweep.runs]
+
+    x64 = None
+    if "jax" in sys.modules:
+        x64 = bool(sys.modules["jax"].config.jax_enable_x64)
+
+    def task(run: SweepRun, stage1_from: str | None) -> dict:
+        return {"name": run.name, "config": texts[run.name], "out": str(out / run.name),
+                "stage1_from": str(out / stage1_from) if stage1_from else None, "force": force, "x64": x64}
+
+    ready: list[tuple[SweepRun, str | None]] = []  # (run, stage-1 source run name)
+    waiting: dict[str, list[SweepRun]] = {}  # a running leader's name -> its group's other runs
+    for key, members in pending.items():
+        if not members:
+            continue
+        if source[key] is not None:
+            ready += [(m, source[key] if m.name != source[key] else None) for m in members]
+        else:
+            ready.append((members[0], None))
+            waiting[members[0].name] = members[1:]
+
+    be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
+    running: dict[object, SweepRun] = {}
+    try:
+        while ready or running:
+            while ready and len(running) < jobs:
+                run, src = ready.pop(0)
+                rows[run.name].update(status="running", stage1_from=src)
+                running[be.submit(task(run, src))] = run
+            for handle in be.wait(list(running)):
+                run = running.pop(handle)
+                res = be.result(handle)
+                tb = res.pop("traceback", None)
+                rows[run.name].update(res)
+                if tb:
+                    atomic_write_text(out / ERRORS_DIR / f"{run.name}.txt", tb)
+                done += 1
+                if run.name in waiting:
+                    followers = waiting.pop(run.name)
+                    src = run.name if _has_stage1(out / run.name, run.config, texts[run.name]) else None
+                    if src is None and followers:  # no stage 1 to share: the next runs it for the rest
+                        ready.append((followers[0], None))
+                        waiting[followers[0].name] = followers[1:]
+                    else:
+                        ready += [(f, src) for f in followers]
+                write_summary()
+                what = res["status"] if res["status"] != "failed" else f"failed ({res.get('error')})"
+                w2 = f", W2 mean {res['w2_mean']:.4f}" if isinstance(res.get("w2_mean"), float) else ""
+                progress(done, total, f"{run.name}: {what}{w2} ({res.get('wall_s') or 0:.0f} s)")
+    except BaseException:  # interrupted: do not wait for the running runs (they resume on a rerun)
+        be.close(wait=False)
+        raise
+    be.close()
+    write_summary()
+    return [rows[r.name] for r in sweep.runs]

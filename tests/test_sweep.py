@@ -1,0 +1,262 @@
+"""Sweeps: expansion and its errors, a two-run local sweep (shared stage 1, skip, a failing run), Ray, the CLI.
+
+The runs use a micro protocol (32 x 32 views, one view per stage, 4 candidates, 2 mapping
+iterations). Compiling dominates: every fresh worker process compiles the protocol once, so the
+local tests share one warm pool (a module fixture) and the Ray test runs one run.
+"""
+
+import concurrent.futures
+import csv
+import json
+import multiprocessing
+from pathlib import Path
+
+import pytest
+
+from raem_jax import cli
+from raem_jax.experiment import load_experiment_config, stage1_key
+from raem_jax.sweep import SweepError, load_sweep, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+MICRO = """\
+seed = 0
+[scene]
+name = "default"
+[capture]
+width = 32
+height = 32
+[protocol]
+stage1_views = 1
+stage2_views = 1
+stage1_candidates = 4
+stage2_candidates = 4
+[mapping]
+iterations = 2
+window = 1
+[policy]
+name = "raem_fisherrf"
+beta1 = 0.5
+[evaluation]
+plots = false
+"""
+
+TWO_RUNS = 'base = "micro.toml"\n[grid]\n"policy.name" = ["fisherrf", "raem_fisherrf"]\n'
+
+
+def _write(folder: Path, sweep_text: str, name: str = "sweep.toml") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "micro.toml").write_text(MICRO)
+    (folder / name).write_text(sweep_text)
+    return folder / name
+
+
+def _strip(x):
+    """Metrics and records without what legitimately differs between runs (wall times, provenance)."""
+    if isinstance(x, dict):
+        return {k: _strip(v) for k, v in x.items() if k not in ("wall_s", "reused_from")}
+    if isinstance(x, list):
+        return [_strip(v) for v in x]
+    return x
+
+
+def _metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def _steps(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "steps.jsonl").read_text().splitlines()]
+
+
+# ------------------------------------------------------------------------------------ expansion
+def test_expansion_grid_zip_variants(tmp_path):
+    path = _write(tmp_path / "sw", """\
+base = "micro.toml"
+[set]
+"protocol.stage2_candidates" = 5
+[grid]
+"scene.name" = ["default", "office"]
+seed = [0, 1]
+[zip]
+"policy.beta1" = [0.5, 1.0]
+"policy.beta2" = [1.0, 0.5]
+[[variants]]
+"policy.name" = "raem_fisherrf"
+[[variants]]
+policy = { name = "uniform_radius", radius = 0.5 }
+""")
+    sweep = load_sweep(path)
+    assert sweep.base == (tmp_path / "sw" / "micro.toml").resolve()
+    assert len(sweep.runs) == 2 * 2 * 2 * 2
+    first, last = sweep.runs[0], sweep.runs[-1]
+    assert first.name == "scene=default,seed=0,beta1=0.5,beta2=1.0,policy=raem_fisherrf"
+    assert last.name == "scene=office,seed=1,beta1=1.0,beta2=0.5,policy=uniform_radius,radius=0.5"
+    assert last.overrides == ('protocol.stage2_candidates=5', 'scene.name="office"', "seed=1", "policy.beta1=1.0",
+                              "policy.beta2=0.5", 'policy.name="uniform_radius"', "policy.radius=0.5")
+    c = last.config
+    assert (c.scene.name, c.seed, c.policy.beta1, c.policy.beta2, c.policy.name, c.policy.radius) == ("office", 1, 1.0, 0.5, "uniform_radius", 0.5)
+    assert all(r.config.protocol.stage2_candidates == 5 and r.config.capture.width == 32 for r in sweep.runs)
+    # the zip advances its lists together: never beta1 = 0.5 with beta2 = 0.5
+    assert {(r.config.policy.beta1, r.config.policy.beta2) for r in sweep.runs} == {(0.5, 1.0), (1.0, 0.5)}
+    assert len({r.name for r in sweep.runs}) == len(sweep.runs)
+    # runs of one scene and seed share stage 1 (beta and radius do not matter to FisherRF's stage 1)
+    assert len({stage1_key(r.config) for r in sweep.runs}) == 4
+
+
+def test_shipped_sweeps_expand():
+    smoke = load_sweep(ROOT / "experiments" / "sweeps" / "smoke.toml")
+    assert [r.config.policy.name for r in smoke.runs] == ["fisherrf", "raem_fisherrf"]
+    assert len({stage1_key(r.config) for r in smoke.runs}) == 1
+    t1 = load_sweep(ROOT / "experiments" / "sweeps" / "table1.toml")
+    assert len(t1.runs) == 5 * 5 * 3 and t1.runs[0].config.capture.width == 64
+    assert {r.config.scene.name for r in t1.runs} == {"default", "office", "corridor", "living_room", "kitchen"}
+    t2 = load_sweep(ROOT / "experiments" / "sweeps" / "table2.toml")
+    columns = {(r.config.policy.name, r.config.policy.radius if r.config.policy.name == "uniform_radius" else None,
+                r.config.policy.beta1 if r.config.policy.name == "raem_fisherrf" else None) for r in t2.runs}
+    assert columns == {("uniform_radius", x, None) for x in (3.0, 2.0, 1.0, 0.5, 0.1)} | {
+        ("raem_fisherrf", None, b) for b in (0.2, 0.5, 1.0, 2.0, 3.0)} | {("expected_distance", None, None)}
+    assert len(t2.runs) == 11 * 3 * 3 and len({stage1_key(r.config) for r in t2.runs}) == 9
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ('base = "micro.toml"\nmode = 1\n', "unknown key 'mode'"),
+        ('base = "micro.toml"\n[grid]\n"policy.nmae" = ["x"]\n', r"run nmae=x: policy: unknown key 'nmae'"),
+        ('base = "micro.toml"\n[grid]\nsed = [1, 2]\n', "unknown key 'sed'"),
+        ('base = "micro.toml"\n[grid]\nseed = [0, -1]\n', "run seed=-1: .*seed must be >= 0"),
+        ('base = "micro.toml"\n[grid]\nseed = 1\n', "grid.seed: expected a non-empty list"),
+        ('base = "micro.toml"\n[zip]\nseed = [0, 1]\n"policy.beta1" = [0.5]\n', "equal lengths"),
+        ('base = "micro.toml"\n[grid]\nseed = [0]\n[zip]\nseed = [1]\n', "'seed' is set in both grid and zip"),
+        ('base = "micro.toml"\n[grid]\n"scene.name" = ["ofice"]\n', "unknown procedural scene 'ofice'"),
+        ('base = "micro.toml"\n[grid]\n"policy.radius" = [1, 1.0]\n', "same config"),
+        ('base = "missing.toml"\n', "base config not found"),
+        ('[grid]\nseed = [1]\n', "base must name"),
+    ],
+)
+def test_sweep_errors_name_the_problem(tmp_path, text, match):
+    path = _write(tmp_path / "sw", text)
+    with pytest.raises(SweepError, match=match):
+        load_sweep(path)
+    with pytest.raises(SweepError, match=match):
+        run_sweep(path, tmp_path / "out")
+    assert not (tmp_path / "out").exists(), "checked before any run"
+
+
+def test_run_sweep_argument_errors(tmp_path):
+    path = _write(tmp_path / "sw", TWO_RUNS)
+    for kwargs, match in (({"backend": "slurm"}, "backend must be one of"), ({"jobs": 0}, "jobs must be a positive"),
+                          ({"address": "x:1"}, "ray backend only")):
+        with pytest.raises(SweepError, match=match):
+            run_sweep(path, tmp_path / "out", **kwargs)
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------ local runs
+@pytest.fixture(scope="module")
+def pool():
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory, pool):
+    root = tmp_path_factory.mktemp("sweep")
+    path = _write(root, TWO_RUNS)
+    out = root / "out"
+    seen = []
+    rows = run_sweep(path, out, executor=pool, progress=lambda done, total, phase: seen.append((done, total, phase)))
+    return path, out, rows, seen
+
+
+def test_local_sweep_shares_stage1(two_runs):
+    path, out, rows, seen = two_runs
+    a, b = "policy=fisherrf", "policy=raem_fisherrf"
+    assert [(r["run"], r["status"]) for r in rows] == [(a, "ok"), (b, "ok")]
+    assert rows[0]["stage1_from"] is None and rows[1]["stage1_from"] == a
+    steps = _steps(out / b)
+    assert [s.get("reused_from") for s in steps] == [str(out / a)] * 2 + [None]
+    assert [s["policy"] for s in steps[1:]] == ["fisherrf", "raem_fisherrf"]
+    for r in rows:
+        m = _metrics(out / r["run"])
+        assert (r["w2_mean"], r["w2_joint"], r["mask_empty_steps"], r["scene"], r["seed"]) == (
+            m["w2_mean"], m["w2_joint"], m["mask_empty_steps"], "default", 0)
+        assert r["policy"] == m["policy"] and r["wall_s"] > 0 and r["error"] is None
+    assert load_experiment_config(out / b / "config.toml") == load_sweep(path).run(b).config
+    # the summary files, one row per run
+    doc = json.loads((out / "sweep.json").read_text())
+    assert [r["run"] for r in doc["runs"]] == [a, b] and doc["runs"] == json.loads(json.dumps(rows))
+    table = list(csv.DictReader((out / "sweep.csv").open()))
+    assert [(t["run"], t["status"]) for t in table] == [(a, "ok"), (b, "ok")]
+    assert float(table[1]["w2_mean"]) == rows[1]["w2_mean"] and table[1]["stage1_from"] == a
+    assert [d for d, _, _ in seen] == [0, 1, 2] and all(t == 2 for _, t, _ in seen)
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_rerun_skips_finished_runs(two_runs, pool):
+    path, out, rows, _ = two_runs
+    before = {r["run"]: (out / r["run"] / "metrics.json").stat().st_mtime_ns for r in rows}
+    again = run_sweep(path, out, executor=pool)
+    assert [r["status"] for r in again] == ["skipped", "skipped"]
+    assert [r["w2_mean"] for r in again] == [r["w2_mean"] for r in rows]
+    assert {r["run"]: (out / r["run"] / "metrics.json").stat().st_mtime_ns for r in rows} == before
+
+
+def test_cli_sweep_on_a_finished_sweep(two_runs, capsys):
+    path, out, rows, _ = two_runs
+    assert cli.main(["sweep", str(path), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "policy=raem_fisherrf  skipped" in text and "2 of 2 runs finished" in text
+    assert f"{rows[1]['w2_mean']:.4f}" in text
+
+
+def test_failing_run_recorded_and_the_sweep_goes_on(two_runs, pool, tmp_path):
+    """The fisherrf run's directory is taken by a foreign file: it fails, the RaEM run runs stage 1 itself."""
+    path, shared_out, _, _ = two_runs
+    out = tmp_path / "out"
+    (out / "policy=fisherrf").mkdir(parents=True)
+    (out / "policy=fisherrf" / "notes.txt").write_text("not a run")
+    rows = run_sweep(path, out, executor=pool)
+    assert [r["status"] for r in rows] == ["failed", "ok"]
+    assert "RunDirError" in rows[0]["error"] and "not empty" in rows[0]["error"] and "\n" not in rows[0]["error"]
+    assert "Traceback" in (out / "errors" / "policy=fisherrf.txt").read_text()
+    assert (out / "policy=fisherrf" / "notes.txt").read_text() == "not a run"
+    assert rows[1]["stage1_from"] is None
+    assert all("reused_from" not in s for s in _steps(out / "policy=raem_fisherrf"))
+    # run separately, stage 1 included, it equals the run that started from the shared stage 1
+    b = "policy=raem_fisherrf"
+    assert _strip(_metrics(out / b)) == _strip(_metrics(shared_out / b))
+    assert _strip(_steps(out / b)) == _strip(_steps(shared_out / b))
+    assert [r["status"] for r in json.loads((out / "sweep.json").read_text())["runs"]] == ["failed", "ok"]
+
+
+# ------------------------------------------------------------------------------------ ray
+def test_ray_backend_gives_the_local_metrics(two_runs, tmp_path):
+    ray = pytest.importorskip("ray")
+    root, local_out = two_runs[0].parent, two_runs[1]
+    path = _write(root, 'base = "micro.toml"\n[grid]\n"policy.name" = ["fisherrf"]\n', name="one.toml")
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        rows = run_sweep(path, tmp_path / "ray", backend="ray")
+    finally:
+        ray.shutdown()
+    assert [r["status"] for r in rows] == ["ok"], rows
+    a = "policy=fisherrf"
+    assert _strip(_metrics(tmp_path / "ray" / a)) == _strip(_metrics(local_out / a))
+    assert _strip(_steps(tmp_path / "ray" / a)) == _strip(_steps(local_out / a))
+
+
+# ------------------------------------------------------------------------------------ cli
+def test_cli_sweep_help_and_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["sweep", "--help"])
+    assert e.value.code == 0 and "--backend" in capsys.readouterr().out
+    path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.nmae" = ["x"]\n')
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("raem: error:") and "unknown key 'nmae'" in err[0]
+    good = _write(tmp_path / "sw", TWO_RUNS, name="good.toml")
+    for argv, match in ((["--jobs", "0"], "--jobs"), (["--address", "x:1"], "--backend ray only")):
+        assert cli.main(["sweep", str(good), "--out", str(tmp_path / "out"), *argv]) == 2
+        assert match in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
