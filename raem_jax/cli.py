@@ -1,4 +1,4 @@
-"""The ``raem`` command line: ``raem run``, ``demo``, ``risk``, ``sweep`` (argparse subcommands).
+"""The ``raem`` command line: ``raem run``, ``demo``, ``risk``, ``sweep``, ``report`` (argparse subcommands).
 
 - ``raem run CONFIG [--out DIR] [--set key=value ...] [--force] [--stage1-from DIR]`` runs the
   staged experiment of SPEC 9 (:func:`raem_jax.experiment.run_experiment`) into a run directory
@@ -8,7 +8,8 @@
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
   a few dozen hand-placed Gaussians (no rendering, no fitting).
 - ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N]`` runs a sweep file
-  (:mod:`raem_jax.sweep`).
+  (:mod:`raem_jax.sweep`); ``raem report DIR ... [--out DIR]`` writes its tables and plots
+  (:mod:`raem_jax.report`).
 - ``raem risk MAP.ply --path PATH.csv`` prints the risk table (alpha_k, the AV@R-closest Gaussian,
   r_mask, the masked count) of a 3DGS PLY made by any tool, anisotropic covariances included.
 
@@ -304,6 +305,20 @@ def _sweep(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+# ------------------------------------------------------------------------------------ raem report
+def _report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    for d in args.dirs:
+        if not Path(d).is_dir():
+            raise ValueError(f"{d}: not a directory")
+    if args.out:
+        _check_out(Path(args.out))
+    report = write_report(args.dirs, args.out)
+    print(f"report: {report} (tables: table1.md, table2.md, CSV and plots beside it)")
+    return 0
+
+
 # ------------------------------------------------------------------------------------ parser
 def _finite_float(text: str) -> float:
     try:
@@ -318,7 +333,7 @@ def _finite_float(text: str) -> float:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raem", description="Risk-aware active view acquisition (RaEM + FisherRF) on Gaussian maps.")
     parser.add_argument("--version", action="version", version=f"raem {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk,sweep}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk,sweep,report}")
 
     run = sub.add_parser("run", help="run the staged experiment of a config (SPEC 9) into a run directory",
                          description="Run the staged risk-aware NBV experiment of CONFIG into a run directory; "
@@ -368,6 +383,14 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
     sweep.add_argument("--force", action="store_true", help="start afresh a run directory that holds a run of another config")
     sweep.set_defaults(func=_sweep)
+
+    report = sub.add_parser("report", help="Tables I and II with confidence intervals, and plots, from sweep or run directories",
+                            description="Collect the runs under DIR ... and write Table I (FisherRF and ray entropy against "
+                            "RaEM, paired over seeds), Table II (radius rules), CSV, Markdown, PNG plots and report.md. "
+                            "See docs/sweeps.md.")
+    report.add_argument("dirs", metavar="DIR", nargs="+", help="sweep output directories or run directories")
+    report.add_argument("--out", metavar="DIR", help="where to write (default: the first DIR's report/)")
+    report.set_defaults(func=_report)
     return parser
 
 

@@ -1,0 +1,191 @@
+"""The report on a small synthetic results set: tables against hand-computed means, t-intervals and pairs."""
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from raem_jax import cli
+from raem_jax.report import collect_runs, table1, table2, write_report
+
+#: Student t quantiles t_{0.975, df} (tables), so that the expected intervals do not use scipy.
+T975 = {1: 12.706204736174707, 2: 4.302652729911275, 5: 2.570581835636314}
+
+# synthetic W2 means: scene -> column -> per seed (0, 1, 2)
+W2 = {
+    "alpha": {
+        "fisherrf": [0.30, 0.26, 0.34],
+        "raem_fisherrf": [0.20, 0.24, 0.25],
+        "random": [0.50, 0.55, 0.45],
+        "ray_entropy": [0.40, 0.30, 0.35],
+    },
+    "beta": {
+        "fisherrf": [0.10, 0.12, 0.11],
+        "raem_fisherrf": [0.11, 0.09, 0.08],
+        "random": [0.60, 0.61, 0.62],
+    },
+}
+
+
+def _run(root: Path, scene, policy, seed, w2_mean, *, beta1=0.2, radius=1.0, empty=(), status="ok"):
+    d = root / f"scene={scene},policy={policy},b={beta1},r={radius},seed={seed}"
+    d.mkdir(parents=True)
+    (d / "config.toml").write_text(
+        f'seed = {seed}\n\n[scene]\nname = "{scene}"\n\n[capture]\nwidth = 64\n\n'
+        f'[policy]\nname = "{policy}"\nbeta1 = {beta1}\nbeta2 = 1.0\nradius = {radius}\n'
+    )
+    if status != "ok":
+        return d
+    m = {
+        "scene": scene, "policy": policy, "seed": seed, "steps": 3, "views": 3,
+        "w2_mean": w2_mean, "w2_joint": "inf" if w2_mean == "inf" else 2 * w2_mean,
+        "alpha": [0.5, 0.4, 0.3], "d_hat": [0.6, 0.45, 0.2],
+        "w2_mean_per_step": [0.9, 0.5, w2_mean],
+        "mask_sizes_stage2": [5, 0], "mask_empty_steps": list(empty),
+    }
+    (d / "metrics.json").write_text(json.dumps(m))
+    return d
+
+
+@pytest.fixture
+def results(tmp_path):
+    root = tmp_path / "sweep"
+    for scene, cols in W2.items():
+        for col, values in cols.items():
+            for seed, v in enumerate(values):
+                _run(root, scene, col, seed, v)
+    # Table II: two radius-3 runs (one with an empty mask), one beta1 = 1 run
+    _run(root, "alpha", "uniform_radius", 0, 0.40, radius=3.0, empty=[2])
+    _run(root, "alpha", "uniform_radius", 1, 0.44, radius=3.0)
+    _run(root, "alpha", "raem_fisherrf", 0, 0.22, beta1=1.0, empty=[1, 2])
+    # a failed run (sweep.json has its error), an unfinished one, a non-finite one
+    failed = _run(root, "beta", "ray_entropy", 0, None, status="failed")
+    _run(root, "beta", "ray_entropy", 1, None, status="unfinished")
+    _run(root, "beta", "ray_entropy", 2, "inf")
+    (root / "sweep.json").write_text(json.dumps({"runs": [
+        {"run": failed.name, "status": "failed", "error": "RuntimeError: boom"},
+        {"run": "scene=gamma,policy=random,seed=0", "status": "failed", "scene": "gamma", "policy": "random", "seed": 0,
+         "error": "ValueError: scene.mesh: file not found"},
+    ]}))
+    return root
+
+
+def _mean_ci(x):
+    x = np.asarray(x, float)
+    n = len(x)
+    sd = math.sqrt(sum((v - x.mean()) ** 2 for v in x) / (n - 1))
+    return x.mean(), T975[n - 1] * sd / math.sqrt(n)
+
+
+def test_collect_runs_lists_every_status(results):
+    runs = collect_runs([results])
+    status = sorted(r.status for r in runs)
+    assert status.count("ok") == 21 + 3
+    assert status.count("failed") == 2 and status.count("unfinished") == 1 and status.count("non-finite") == 1
+    failed = {r.error for r in runs if r.status == "failed"}
+    assert failed == {"RuntimeError: boom", "ValueError: scene.mesh: file not found"}
+    with pytest.raises(ValueError, match="holds no run"):
+        (results.parent / "empty").mkdir()
+        collect_runs([results.parent / "empty"])
+
+
+def test_table1_against_hand_computed_statistics(results):
+    rows = {(r["metric"], r["scene"], r["baseline"]): r for r in table1(collect_runs([results]))}
+    for scene in ("alpha", "beta"):
+        r = rows[("w2_mean", scene, "fisherrf")]
+        assert r["raem"] == "raem_fisherrf b1=0.2"  # the paper's beta1, not the beta1 = 1 run
+        b, x = W2[scene]["fisherrf"], W2[scene]["raem_fisherrf"]
+        for stats, values in ((r["baseline_stats"], b), (r["raem_stats"], x), (r["random_stats"], W2[scene]["random"])):
+            m, h = _mean_ci(values)
+            assert stats["n"] == 3 and stats["mean"] == pytest.approx(m, rel=1e-12) and stats["ci"] == pytest.approx(h, rel=1e-9)
+        d = np.subtract(b, x)
+        md, hd = _mean_ci(d)
+        p = r["paired"]
+        assert p["n"] == 3 and p["diff"] == pytest.approx(md, rel=1e-12) and p["diff_ci"] == pytest.approx(hd, rel=1e-9)
+        assert p["wins"] == int(np.sum(np.asarray(x) < np.asarray(b)))
+        assert p["reduction_pct"] == pytest.approx(100 * md / np.mean(b), rel=1e-12)
+        # the paired t-test with 2 degrees of freedom: p = 1 - |t| / sqrt(t^2 + 2)
+        t = md / (np.std(d, ddof=1) / math.sqrt(3))
+        assert p["p"] == pytest.approx(1 - abs(t) / math.sqrt(t * t + 2), rel=1e-9)
+        # W2 joint is twice W2 mean in this set
+        assert rows[("w2_joint", scene, "fisherrf")]["paired"]["diff"] == pytest.approx(2 * md, rel=1e-12)
+    assert rows[("w2_mean", "alpha", "fisherrf")]["paired"]["wins"] == 3
+    assert rows[("w2_mean", "beta", "fisherrf")]["paired"]["wins"] == 2
+    # overall: the six (scene, seed) pairs pooled
+    o = rows[("w2_mean", "overall", "fisherrf")]
+    b = W2["alpha"]["fisherrf"] + W2["beta"]["fisherrf"]
+    x = W2["alpha"]["raem_fisherrf"] + W2["beta"]["raem_fisherrf"]
+    m, h = _mean_ci(b)
+    assert o["baseline_stats"]["n"] == 6 and o["baseline_stats"]["mean"] == pytest.approx(m) and o["baseline_stats"]["ci"] == pytest.approx(h)
+    md, hd = _mean_ci(np.subtract(b, x))
+    assert o["paired"]["n"] == 6 and o["paired"]["diff"] == pytest.approx(md) and o["paired"]["diff_ci"] == pytest.approx(hd)
+    assert o["paired"]["wins"] == 5
+    # ray entropy: the baseline on alpha only; its RaEM column never ran: absent, not 0
+    r = rows[("w2_mean", "alpha", "ray_entropy")]
+    assert r["baseline_stats"]["n"] == 3 and r["baseline_stats"]["mean"] == pytest.approx(0.35)
+    assert r["raem_stats"] == {"n": 0, "mean": None, "ci": None} and r["paired"] is None
+    # the failed / unfinished / non-finite ray_entropy runs on beta are left out
+    assert rows[("w2_mean", "beta", "ray_entropy")]["baseline_stats"]["n"] == 0
+
+
+def test_table2_columns_and_empty_masks(results):
+    rows = {(r["column"], r["scene"]): r for r in table2(collect_runs([results]))}
+    assert [c for c, s in rows if s == "overall"][:11] == [
+        "uniform_radius r=3", "uniform_radius r=2", "uniform_radius r=1", "uniform_radius r=0.5", "uniform_radius r=0.1",
+        "raem_fisherrf b1=0.2", "raem_fisherrf b1=0.5", "raem_fisherrf b1=1", "raem_fisherrf b1=2", "raem_fisherrf b1=3",
+        "expected_distance"]
+    r3 = rows[("uniform_radius r=3", "alpha")]
+    m, h = _mean_ci([0.40, 0.44])
+    assert r3["w2_mean"]["n"] == 2 and r3["w2_mean"]["mean"] == pytest.approx(m) and r3["w2_mean"]["ci"] == pytest.approx(h)
+    assert (r3["empty_steps"], r3["stage2_steps"], r3["runs_with_empty"]) == (1, 4, 1)
+    b1 = rows[("raem_fisherrf b1=1", "overall")]
+    assert b1["w2_mean"] == {"n": 1, "mean": 0.22, "ci": None} and (b1["empty_steps"], b1["stage2_steps"]) == (2, 2)
+    absent = rows[("uniform_radius r=0.1", "overall")]
+    assert absent["w2_mean"]["n"] == 0 and absent["empty_steps"] is None
+    r02 = rows[("raem_fisherrf b1=0.2", "beta")]
+    assert r02["w2_mean"]["mean"] == pytest.approx(np.mean(W2["beta"]["raem_fisherrf"]))
+
+
+def test_write_report_files(results, tmp_path):
+    # the plot of the masked environment is linked from the run directory, when the run drew it
+    env = results / "scene=alpha,policy=fisherrf,b=0.2,r=1.0,seed=0" / "plots" / "environment.png"
+    env.parent.mkdir()
+    env.write_bytes(b"\x89PNG")
+    report = write_report([results])
+    out = results / "report"
+    assert report == out / "report.md"
+    for f in ("table1.csv", "table1.md", "table2.csv", "table2.md", "runs.csv", "w2_table1.png", "w2_table2.png",
+              "w2_views.png", "risk_alpha.png", "risk_beta.png"):
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    text = report.read_text()
+    assert "](../scene=alpha,policy=fisherrf,b=0.2,r=1.0,seed=0/plots/environment.png)" in text
+    assert "RuntimeError: boom" in text and "scene.mesh: file not found" in text and "non-finite" in text
+    for f in ("w2_table1.png", "risk_alpha.png", "table1.csv"):
+        assert f"({f})" in text
+    # CSV: absent columns are empty cells, not zeros
+    t1 = list(csv.DictReader((out / "table1.csv").open()))
+    ray = next(r for r in t1 if r["metric"] == "w2_mean" and r["scene"] == "alpha" and r["baseline"] == "ray_entropy")
+    assert ray["raem_n"] == "0" and ray["raem_mean"] == "" and ray["diff_mean"] == "" and ray["p_value"] == ""
+    fish = next(r for r in t1 if r["metric"] == "w2_mean" and r["scene"] == "alpha" and r["baseline"] == "fisherrf")
+    assert float(fish["baseline_mean"]) == pytest.approx(0.30) and fish["raem_wins"] == "3"
+    md = (out / "table1.md").read_text()
+    assert "| alpha | fisherrf: 0.3000 ± " in md and "| – |" in md
+    t2 = (out / "table2.md").read_text()
+    assert "| uniform_radius r=3 | 0.4200 ± " in t2 and "1 / 4 (25 %)" in t2
+    assert "| uniform_radius r=0.1 | – | – |" in t2
+    assert not list(out.glob("*.tmp"))
+
+
+def test_cli_report(results, tmp_path, capsys):
+    assert cli.main(["report", str(results), "--out", str(tmp_path / "rep")]) == 0
+    out = capsys.readouterr().out
+    assert "report.md" in out and (tmp_path / "rep" / "report.md").is_file()
+    assert cli.main(["report", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("raem: error:") and "not a directory" in err[0]
+    with pytest.raises(SystemExit) as e:
+        cli.main(["report", "--help"])
+    assert e.value.code == 0
