@@ -4,7 +4,7 @@ Modules, in the one-way order in which they import each other (each only imports
 it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
 types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``config``, ``scenes``,
 ``ply``, ``render``, ``metrics``, ``groundtruth``, ``frames``, ``fisher``, ``mapping``,
-``policies``, ``experiment``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher ->
+``policies``, ``experiment``, ``report``, ``sweep``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher ->
 policies -> experiment.
 
 The stage modules are importable as ``raem_jax.<module>``; the names most used are re-exported
@@ -12,7 +12,7 @@ here. ``raem_jax.render`` is the function; its package is ``raem_jax.render`` in
 (``from raem_jax.render import bin_tiles`` works as usual).
 """
 
-from . import camera, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, risk, scenes
+from . import camera, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, report, risk, scenes, sweep
 from ._checks import MissingFileError
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
 from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
@@ -24,8 +24,10 @@ from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
 from .policies import POLICIES, Policy, PolicyConfig, Selection, TrainState, register_policy, select, train_state
 from .render import RenderOutput, pair_capacity, render, render_features
+from .report import ReportRun, collect_runs, write_report
 from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
 from .scenes import Scene, load_scene
+from .sweep import Sweep, SweepError, SweepRun, load_sweep, run_sweep
 
 __all__ = [
     # modules
@@ -39,8 +41,10 @@ __all__ = [
     "mapping",
     "ply",
     "policies",
+    "report",
     "risk",
     "scenes",
+    "sweep",
     # cameras and scenes
     "Camera",
     "OPENGL_FROM_OPENCV",
@@ -95,6 +99,15 @@ __all__ = [
     "register_policy",
     "select",
     "train_state",
+    # sweeps and the report
+    "Sweep",
+    "SweepRun",
+    "load_sweep",
+    "run_sweep",
+    "ReportRun",
+    "collect_runs",
+    "write_report",
     # errors
     "MissingFileError",
+    "SweepError",
 ]

@@ -1,8 +1,9 @@
 """Sweeps: expansion and its errors, a two-run local sweep (shared stage 1, skip, a failing run), Ray, the CLI.
 
-The runs use a micro protocol (32 x 32 views, one view per stage, 4 candidates, 2 mapping
-iterations). Compiling dominates: every fresh worker process compiles the protocol once, so the
-local tests share one warm pool (a module fixture) and the Ray test runs one run.
+The runs use a micro protocol (32 x 32 views; stage 1 is the initial view alone, stage 2 one view
+from 4 candidates; 2 mapping iterations). Compiling dominates (about a minute per fresh worker
+process): the local tests share one warm pool (a module fixture), and the Ray test runs one run
+of the initial view alone, compared with the same run on the warm pool.
 """
 
 import concurrent.futures
@@ -27,7 +28,7 @@ name = "default"
 width = 32
 height = 32
 [protocol]
-stage1_views = 1
+stage1_views = 0
 stage2_views = 1
 stage1_candidates = 4
 stage2_candidates = 4
@@ -175,8 +176,8 @@ def test_local_sweep_shares_stage1(two_runs):
     assert [(r["run"], r["status"]) for r in rows] == [(a, "ok"), (b, "ok")]
     assert rows[0]["stage1_from"] is None and rows[1]["stage1_from"] == a
     steps = _steps(out / b)
-    assert [s.get("reused_from") for s in steps] == [str(out / a)] * 2 + [None]
-    assert [s["policy"] for s in steps[1:]] == ["fisherrf", "raem_fisherrf"]
+    assert [s.get("reused_from") for s in steps] == [str(out / a), None]
+    assert [s["policy"] for s in steps] == [None, "raem_fisherrf"]
     for r in rows:
         m = _metrics(out / r["run"])
         assert (r["w2_mean"], r["w2_joint"], r["mask_empty_steps"], r["scene"], r["seed"]) == (
@@ -231,19 +232,21 @@ def test_failing_run_recorded_and_the_sweep_goes_on(two_runs, pool, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ ray
-def test_ray_backend_gives_the_local_metrics(two_runs, tmp_path):
+def test_ray_backend_gives_the_local_metrics(two_runs, pool, tmp_path):
     ray = pytest.importorskip("ray")
-    root, local_out = two_runs[0].parent, two_runs[1]
-    path = _write(root, 'base = "micro.toml"\n[grid]\n"policy.name" = ["fisherrf"]\n', name="one.toml")
+    root = two_runs[0].parent
+    path = _write(root, 'base = "micro.toml"\n[set]\n"protocol.stage2_views" = 0\n[grid]\n"policy.name" = ["fisherrf"]\n', name="one.toml")
+    local = run_sweep(path, tmp_path / "local", executor=pool)
     ray.init(num_cpus=2, include_dashboard=False)
     try:
         rows = run_sweep(path, tmp_path / "ray", backend="ray")
     finally:
         ray.shutdown()
-    assert [r["status"] for r in rows] == ["ok"], rows
+    assert [r["status"] for r in rows] == [r["status"] for r in local] == ["ok"], rows
     a = "policy=fisherrf"
-    assert _strip(_metrics(tmp_path / "ray" / a)) == _strip(_metrics(local_out / a))
-    assert _strip(_steps(tmp_path / "ray" / a)) == _strip(_steps(local_out / a))
+    assert rows[0]["w2_mean"] == local[0]["w2_mean"]
+    assert _strip(_metrics(tmp_path / "ray" / a)) == _strip(_metrics(tmp_path / "local" / a))
+    assert _strip(_steps(tmp_path / "ray" / a)) == _strip(_steps(tmp_path / "local" / a))
 
 
 # ------------------------------------------------------------------------------------ cli
