@@ -460,6 +460,7 @@ def _plot_views(path: Path, runs, scenes, columns) -> None:
             xs = sorted(curves)
             ax.plot(xs, [np.mean(curves[x]) for x in xs], "o-", ms=3, color=f"C{i % 10}", label=col)
         ax.set_title(scene, fontsize=9)
+        ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel("views")
         ax.set_ylabel("W2 mean [m]")
     if axes:

@@ -65,7 +65,7 @@ from pathlib import Path
 
 from . import config as _config
 from .experiment import ExperimentConfig, load_experiment_config, run_experiment, stage1_key
-from .experiment.rundir import atomic_write_text
+from .experiment.rundir import atomic_write_text, dumps
 
 __all__ = ["Sweep", "SweepError", "SweepRun", "load_sweep", "run_sweep"]
 
@@ -387,7 +387,7 @@ def _csv_text(rows: Sequence[dict]) -> str:
             if c == "mask_empty_steps" and v is not None:
                 v = ";".join(str(s) for s in v)
             elif isinstance(v, float):
-                v = "" if not math.isfinite(v) else repr(v)
+                v = repr(v) if math.isfinite(v) else str(v)
             out.append("" if v is None else v)
         w.writerow(out)
     return buf.getvalue()
@@ -458,7 +458,7 @@ def run_sweep(
         doc = {"sweep": str(sweep.path) if sweep.path else None, "base": str(sweep.base),
                "wall_s": time.perf_counter() - t0, "runs": ordered}
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / SUMMARY_JSON, json.dumps(doc, indent=1, allow_nan=False, default=str) + "\n")
+        atomic_write_text(out / SUMMARY_JSON, dumps(doc, indent=1) + "\n")  # non-finite W2 as "inf" / "nan"
         atomic_write_text(out / SUMMARY_CSV, _csv_text(ordered))
 
     # groups of one stage 1, in order of first appearance; each group's stage-1 source

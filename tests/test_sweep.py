@@ -263,3 +263,10 @@ def test_cli_sweep_help_and_errors(tmp_path, capsys):
         assert cli.main(["sweep", str(good), "--out", str(tmp_path / "out"), *argv]) == 2
         assert match in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_summary_writes_non_finite_w2_as_text():
+    from raem_jax.sweep import _csv_text
+
+    rows = list(csv.DictReader(_csv_text([{"run": "x", "status": "ok", "w2_mean": float("inf"), "mask_empty_steps": [2, 3]}]).splitlines()))
+    assert rows[0]["w2_mean"] == "inf" and rows[0]["mask_empty_steps"] == "2;3" and rows[0]["error"] == ""
