@@ -321,14 +321,19 @@ class _LocalBackend:
             self.executor.shutdown(wait=wait, cancel_futures=True)
 
 
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise SweepError("the ray backend needs ray: pip install 'raem_jax[ray]'") from None
+    return ray
+
+
 class _RayBackend:
     """``ray.remote`` tasks on the cluster at ``address``, or on a local Ray instance."""
 
     def __init__(self, address: str | None):
-        try:
-            import ray
-        except ImportError:
-            raise SweepError("the ray backend needs ray: pip install 'raem_jax[ray]'") from None
+        ray = _import_ray()
         self.ray = ray
         self.own = not ray.is_initialized()
         if self.own:
@@ -436,6 +441,8 @@ def run_sweep(
         raise SweepError("address applies to the ray backend only")
     if executor is not None and backend != "local":
         raise SweepError("executor applies to the local backend only")
+    if backend == "ray":
+        _import_ray()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise SweepError(f"output {out} exists and is not a directory")

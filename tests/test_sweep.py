@@ -270,3 +270,67 @@ def test_summary_writes_non_finite_w2_as_text():
 
     rows = list(csv.DictReader(_csv_text([{"run": "x", "status": "ok", "w2_mean": float("inf"), "mask_empty_steps": [2, 3]}]).splitlines()))
     assert rows[0]["w2_mean"] == "inf" and rows[0]["mask_empty_steps"] == "2;3" and rows[0]["error"] == ""
+
+
+def test_ray_missing_is_one_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "ray", None)  # import ray raises ImportError
+    with pytest.raises(SweepError, match=r"needs ray: pip install 'raem_jax\[ray\]'"):
+        run_sweep(_write(tmp_path / "sw", TWO_RUNS), tmp_path / "out", backend="ray")
+    assert not (tmp_path / "out").exists()
+
+
+def test_schedule_is_a_dag_of_stage1_groups(tmp_path, monkeypatch):
+    """With a stand-in for the run (threads, no experiment): groups in parallel, followers after their source."""
+    import threading
+    import time
+
+    from raem_jax import sweep as sweep_mod
+
+    path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\nseed = [0, 1]\n'
+                  '"policy.name" = ["fisherrf", "raem_fisherrf", "uniform_radius"]\n')
+    out = tmp_path / "out"
+    log, lock, running = [], threading.Lock(), [0, 0]  # (now, most at once)
+
+    def fake(task):
+        with lock:
+            running[0] += 1
+            running[1] = max(running)
+            log.append(("start", task["name"], task["stage1_from"]))
+        time.sleep(0.2)
+        d = Path(task["out"])
+        failed = task["name"] == "seed=0,policy=fisherrf"
+        if not failed:
+            (d / "state").mkdir(parents=True)
+            (d / "config.toml").write_text(task["config"])
+            (d / "state" / "stage1.mapper").write_text("")
+            (d / "steps.jsonl").write_text('{"step": 0}\n{"step": 1}\n')
+            (d / "metrics.json").write_text(json.dumps({"w2_mean": 0.5, "w2_joint": 1.0, "mask_empty_steps": []}))
+        with lock:
+            running[0] -= 1
+            log.append(("end", task["name"], None))
+        return {"status": "failed", "error": "RuntimeError: boom"} if failed else {"status": "ok", "w2_mean": 0.5, "wall_s": 0.2}
+
+    monkeypatch.setattr(sweep_mod, "_execute", fake)
+    with concurrent.futures.ThreadPoolExecutor(2) as ex:
+        rows = run_sweep(path, out, jobs=2, executor=ex)
+    status = {r["run"]: (r["status"], r["stage1_from"]) for r in rows}
+    assert status == {
+        "seed=0,policy=fisherrf": ("failed", None),
+        "seed=0,policy=raem_fisherrf": ("ok", None),  # the failed first run left no stage 1: it runs its own
+        "seed=0,policy=uniform_radius": ("ok", "seed=0,policy=raem_fisherrf"),
+        "seed=1,policy=fisherrf": ("ok", None),
+        "seed=1,policy=raem_fisherrf": ("ok", "seed=1,policy=fisherrf"),
+        "seed=1,policy=uniform_radius": ("ok", "seed=1,policy=fisherrf"),
+    }
+    order = [(kind, name) for kind, name, _ in log]
+    for name, (_, src) in status.items():
+        if src:  # a follower starts after its source has finished
+            assert order.index(("start", name)) > order.index(("end", src))
+    assert order[:2] == [("start", "seed=0,policy=fisherrf"), ("start", "seed=1,policy=fisherrf")]  # groups in parallel
+    assert running[1] == 2
+    # a rerun: the finished runs are skipped, the failed one runs again from the stage 1 on disk
+    log.clear()
+    with concurrent.futures.ThreadPoolExecutor(2) as ex:
+        rows = run_sweep(path, out, jobs=2, executor=ex)
+    assert [e for e in log if e[0] == "start"] == [("start", "seed=0,policy=fisherrf", str(out / "seed=0,policy=raem_fisherrf"))]
+    assert [r["status"] for r in rows].count("skipped") == 5
