@@ -31,8 +31,9 @@ before any run starts. A run's name lists its values, e.g. ``scene=office,policy
 - runs with equal :func:`~raem_jax.experiment.stage1_key` compute stage 1 once: the first runs
   fully and the others start from its saved stage 1 (``stage1_from``), which
   :func:`~raem_jax.experiment.run_experiment` guarantees equals running it again. Groups run in
-  parallel, the runs of a group in parallel once the first has finished; when the first fails
-  before finishing stage 1, the others run stage 1 themselves;
+  parallel, the runs of a group in parallel once the first has finished (and before the first
+  runs of later groups, so that a sweep stopped part way holds whole groups); when the first
+  fails before finishing stage 1, the others run stage 1 themselves;
 - a run that fails is recorded (its error in the summary, its traceback in
   ``out_dir/errors/<run>.txt``) and the sweep goes on;
 - the summary, ``out_dir/sweep.json`` and ``out_dir/sweep.csv`` (one row per run: status, W2
@@ -522,11 +523,12 @@ def run_sweep(
                 if run.name in waiting:
                     followers = waiting.pop(run.name)
                     src = run.name if _has_stage1(out / run.name, run.config, texts[run.name]) else None
+                    # a finished group's runs go first: a sweep stopped part way holds whole groups
                     if src is None and followers:  # no stage 1 to share: the next runs it for the rest
-                        ready.append((followers[0], None))
+                        ready.insert(0, (followers[0], None))
                         waiting[followers[0].name] = followers[1:]
                     else:
-                        ready += [(f, src) for f in followers]
+                        ready[:0] = [(f, src) for f in followers]
                 write_summary()
                 what = res["status"] if res["status"] != "failed" else f"failed ({res.get('error')})"
                 w2 = f", W2 mean {res['w2_mean']:.4f}" if isinstance(res.get("w2_mean"), float) else ""

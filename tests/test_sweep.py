@@ -334,3 +334,26 @@ def test_schedule_is_a_dag_of_stage1_groups(tmp_path, monkeypatch):
         rows = run_sweep(path, out, jobs=2, executor=ex)
     assert [e for e in log if e[0] == "start"] == [("start", "seed=0,policy=fisherrf", str(out / "seed=0,policy=raem_fisherrf"))]
     assert [r["status"] for r in rows].count("skipped") == 5
+
+
+def test_a_finished_groups_runs_go_before_later_groups(tmp_path, monkeypatch):
+    """One at a time: each group's followers run right after their source, so a stopped sweep holds whole groups."""
+    from raem_jax import sweep as sweep_mod
+
+    path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["fisherrf", "raem_fisherrf"]\nseed = [0, 1]\n')
+    started = []
+
+    def fake(task):
+        started.append(task["name"])
+        d = Path(task["out"])
+        (d / "state").mkdir(parents=True)
+        (d / "config.toml").write_text(task["config"])
+        (d / "state" / "stage1.mapper").write_text("")
+        (d / "steps.jsonl").write_text('{"step": 0}\n{"step": 1}\n')
+        (d / "metrics.json").write_text(json.dumps({"w2_mean": 0.5, "w2_joint": 1.0, "mask_empty_steps": []}))
+        return {"status": "ok", "w2_mean": 0.5, "wall_s": 0.0}
+
+    monkeypatch.setattr(sweep_mod, "_execute", fake)
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
+        run_sweep(path, tmp_path / "out", jobs=1, executor=ex)
+    assert started == ["policy=fisherrf,seed=0", "policy=raem_fisherrf,seed=0", "policy=fisherrf,seed=1", "policy=raem_fisherrf,seed=1"]
