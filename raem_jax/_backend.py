@@ -11,6 +11,7 @@ fast path                  what it does                        plain version
                            on the CPU backend
 :func:`spatial_argsort`    NumPy argsort when eager on CPU     ``jnp.argsort``
 :func:`run_chunks`         host threads, ``workers`` at once   one call after the other
+                           (at most cores - 1 on the CPU)
 :func:`rounding_zero`      a runtime 0 that pins rounding      the constant 0
 =========================  ==================================  ===========================
 
@@ -21,6 +22,7 @@ path that needs a camera, so it lives there, beside its plain whole-view version
 from __future__ import annotations
 
 import concurrent.futures
+import os
 from collections.abc import Callable
 
 import jax
@@ -29,7 +31,7 @@ import numpy as np
 
 from ._checks import is_traced
 
-__all__ = ["rounding_zero", "run_chunks", "sort_keys", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
+__all__ = ["cpu_thread_limit", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
 
 
 # ---------------------------------------------------------------------------------- sorting
@@ -73,13 +75,29 @@ def spatial_argsort(codes):
 
 
 # ---------------------------------------------------------------------------------- concurrency
+def cpu_thread_limit() -> int:
+    """Computations the CPU backend may run at once from host threads: one fewer than its cores.
+
+    XLA's CPU client runs a computation's host callbacks (the renderer's :func:`sort_keys`) on its
+    thread pool, one thread per core, and a callback waits for the transfer of its arguments, which
+    needs a free pool thread. With as many computations in flight as the pool has threads, every
+    thread can be waiting in a callback: a deadlock (seen on 2 cores while scoring 250 candidates
+    at 256 x 256). One thread kept free rules it out.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores - 1)
+
+
 def run_chunks(call: Callable[[int], object], n: int, workers: int, *, traced: bool = False) -> list:
     """``[call(0), ..., call(n - 1)]``, from ``workers`` host threads at once when that can help.
 
     One traversal keeps the CPU backend's cores only partly busy, and chunks in flight from two
-    threads fill the gaps. The plain version (``workers == 1``, or traced arguments: tracing is per
+    threads fill the gaps. On the CPU backend at most :func:`cpu_thread_limit` threads are used
+    (so none on 2 cores). The plain version (one thread, or traced arguments: tracing is per
     thread) calls one after the other. Results do not depend on ``workers``.
     """
+    if jax.default_backend() == "cpu":
+        workers = min(workers, cpu_thread_limit())
     if traced or workers == 1 or n <= 1:
         return [call(k) for k in range(n)]
     # JAX compiles a function once even when threads call it together for the first time

@@ -28,6 +28,26 @@ def test_run_chunks_equals_one_after_the_other(workers):
         np.testing.assert_array_equal(x, call(k))
 
 
+@pytest.mark.parametrize("cores", [1, 2, 3])
+def test_run_chunks_keeps_a_cpu_pool_thread_free(cores, monkeypatch):
+    """On the CPU backend at most cores - 1 computations run at once (host callbacks could deadlock the pool)."""
+    import threading
+
+    monkeypatch.setattr(_backend.os, "sched_getaffinity", lambda pid: set(range(cores)), raising=False)
+    assert _backend.cpu_thread_limit() == max(1, cores - 1)
+    threads = set()
+
+    def call(k):
+        threads.add(threading.get_ident())
+        return jnp.arange(3.0) + k
+
+    got = _backend.run_chunks(call, 6, workers=4)
+    assert [float(x[0]) for x in got] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    if jax.default_backend() == "cpu" and cores <= 2:
+        assert threads == {threading.get_ident()}  # one after the other, in the calling thread
+    assert len(threads) <= max(1, cores - 1)
+
+
 def test_rounding_pins_agree_with_the_plain_zero():
     rng = np.random.default_rng(2)
     wp = rng.uniform(-1, 1, (7, 3))
