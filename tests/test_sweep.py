@@ -1,15 +1,15 @@
 """Sweeps: expansion and its errors, a two-run local sweep (shared stage 1, skip, a failing run), Ray, the CLI.
 
-The runs use a micro protocol (32 x 32 views; stage 1 is the initial view alone, stage 2 one view
-from 4 candidates; 2 mapping iterations). Compiling dominates (about a minute per fresh worker
-process): the local tests share one warm pool (a module fixture), and the Ray test runs one run
-of the initial view alone, compared with the same run on the warm pool.
+The runs use a micro protocol (48 x 48 views, the quick config's size; stage 1 is the initial view
+alone, stage 2 one view from 4 candidates; 2 mapping iterations). Compiling dominates (about a
+minute per fresh process), so the two-run sweeps run in this process (an executor of one thread:
+they share the compiled functions of the experiment tests), and one run of the initial view alone
+goes through each real backend, the spawn process pool and Ray, compared with the same run here.
 """
 
 import concurrent.futures
 import csv
 import json
-import multiprocessing
 from pathlib import Path
 
 import pytest
@@ -25,8 +25,8 @@ seed = 0
 [scene]
 name = "default"
 [capture]
-width = 32
-height = 32
+width = 48
+height = 48
 [protocol]
 stage1_views = 0
 stage2_views = 1
@@ -96,7 +96,7 @@ policy = { name = "uniform_radius", radius = 0.5 }
                               "policy.beta2=0.5", 'policy.name="uniform_radius"', "policy.radius=0.5")
     c = last.config
     assert (c.scene.name, c.seed, c.policy.beta1, c.policy.beta2, c.policy.name, c.policy.radius) == ("office", 1, 1.0, 0.5, "uniform_radius", 0.5)
-    assert all(r.config.protocol.stage2_candidates == 5 and r.config.capture.width == 32 for r in sweep.runs)
+    assert all(r.config.protocol.stage2_candidates == 5 and r.config.capture.width == 48 for r in sweep.runs)
     # the zip advances its lists together: never beta1 = 0.5 with beta2 = 0.5
     assert {(r.config.policy.beta1, r.config.policy.beta2) for r in sweep.runs} == {(0.5, 1.0), (1.0, 0.5)}
     assert len({r.name for r in sweep.runs}) == len(sweep.runs)
@@ -156,7 +156,8 @@ def test_run_sweep_argument_errors(tmp_path):
 # ------------------------------------------------------------------------------------ local runs
 @pytest.fixture(scope="module")
 def pool():
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as ex:
+    """An executor of one thread: the runs execute in this process (the backends are tested below)."""
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
         yield ex
 
 
@@ -231,22 +232,41 @@ def test_failing_run_recorded_and_the_sweep_goes_on(two_runs, pool, tmp_path):
     assert [r["status"] for r in json.loads((out / "sweep.json").read_text())["runs"]] == ["failed", "ok"]
 
 
-# ------------------------------------------------------------------------------------ ray
-def test_ray_backend_gives_the_local_metrics(two_runs, pool, tmp_path):
+# ------------------------------------------------------------------------------------ backends
+ONE_RUN = 'base = "micro.toml"\n[set]\n"protocol.stage2_views" = 0\n[grid]\n"policy.name" = ["fisherrf"]\n'
+
+
+@pytest.fixture(scope="module")
+def one_run(two_runs, pool, tmp_path_factory):
+    """The initial view alone, run in this process: the reference of the backends."""
+    root = tmp_path_factory.mktemp("one")
+    path = _write(root, ONE_RUN, name="one.toml")
+    return path, root / "here", run_sweep(path, root / "here", executor=pool)
+
+
+def _same_run(rows, ref_rows, out, ref_out):
+    assert [r["status"] for r in rows] == [r["status"] for r in ref_rows] == ["ok"], rows
+    a = "policy=fisherrf"
+    assert rows[0]["w2_mean"] == ref_rows[0]["w2_mean"]
+    assert _strip(_metrics(out / a)) == _strip(_metrics(ref_out / a))
+    assert _strip(_steps(out / a)) == _strip(_steps(ref_out / a))
+
+
+def test_process_pool_gives_the_in_process_metrics(one_run, tmp_path):
+    path, here, ref = one_run
+    rows = run_sweep(path, tmp_path / "pool", backend="local", jobs=1)  # its own spawn pool
+    _same_run(rows, ref, tmp_path / "pool", here)
+
+
+def test_ray_backend_gives_the_local_metrics(one_run, tmp_path):
     ray = pytest.importorskip("ray")
-    root = two_runs[0].parent
-    path = _write(root, 'base = "micro.toml"\n[set]\n"protocol.stage2_views" = 0\n[grid]\n"policy.name" = ["fisherrf"]\n', name="one.toml")
-    local = run_sweep(path, tmp_path / "local", executor=pool)
+    path, here, ref = one_run
     ray.init(num_cpus=2, include_dashboard=False)
     try:
         rows = run_sweep(path, tmp_path / "ray", backend="ray")
     finally:
         ray.shutdown()
-    assert [r["status"] for r in rows] == [r["status"] for r in local] == ["ok"], rows
-    a = "policy=fisherrf"
-    assert rows[0]["w2_mean"] == local[0]["w2_mean"]
-    assert _strip(_metrics(tmp_path / "ray" / a)) == _strip(_metrics(tmp_path / "local" / a))
-    assert _strip(_steps(tmp_path / "ray" / a)) == _strip(_steps(tmp_path / "local" / a))
+    _same_run(rows, ref, tmp_path / "ray", here)
 
 
 # ------------------------------------------------------------------------------------ cli
