@@ -1,4 +1,4 @@
-"""Every notebook in notebooks/ runs top to bottom without error; those committed with outputs still have them."""
+"""Every notebook in notebooks/ runs top to bottom without error and is committed with its outputs."""
 
 from pathlib import Path
 
@@ -8,8 +8,6 @@ from nbclient import NotebookClient
 
 NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
-#: Notebooks committed executed, so that a reader sees their outputs (plots included) without running them.
-WITH_OUTPUTS = ["explore.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
@@ -24,10 +22,11 @@ def test_there_are_notebooks():
     assert NOTEBOOKS, "notebooks/ holds no notebook"
 
 
-@pytest.mark.parametrize("name", WITH_OUTPUTS)
-def test_notebook_committed_with_outputs(name):
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_committed_with_outputs(path):
     """The committed file (not a fresh execution) holds the outputs of one run top to bottom, images included."""
-    nb = nbformat.read(NOTEBOOK_DIR / name, as_version=4)
+    name = path.name
+    nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
     code = [c for c in nb.cells if c.cell_type == "code" and c.source.strip()]
     assert code, f"{name} has no code cell"
