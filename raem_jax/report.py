@@ -314,6 +314,14 @@ def _csv(header, rows) -> str:
     return buf.getvalue()
 
 
+#: The report's subfolder holding a copy of each linked run's ``plots/environment.png``.
+ENVIRONMENT_DIR = "environment"
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
 def _write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
@@ -483,7 +491,8 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     Returns:
         The path of ``report.md``. Files: ``table1.csv``, ``table1.md``, ``table2.csv``,
         ``table2.md``, ``runs.csv`` (every run with its status), ``w2_table1.png``,
-        ``w2_table2.png``, ``risk_<scene>.png``, ``w2_views.png``. Raises ``ValueError`` for a
+        ``w2_table2.png``, ``risk_<scene>.png``, ``w2_views.png`` and ``environment/<run>.png`` (a
+        copy of the first seed's masked-environment plot per scene and column). Raises ``ValueError`` for a
         directory that holds no run; a failed run is listed, never an error.
     """
     if not dirs:
@@ -572,8 +581,13 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         env.setdefault((r.scene, r.column), r)
     for (scene, column), r in env.items():
         p = r.path / "plots" / "environment.png"
-        link = f"[{scene}, {column}, seed {r.seed}]({Path(os.path.relpath(p, out)).as_posix()})" if p.is_file() else f"{scene}, {column}: no plot (plots = false)"
-        md.append(f"- {link}")
+        if p.is_file():  # copied, so that the report folder stands alone (run directories hold maps and frames)
+            copy = Path(ENVIRONMENT_DIR) / f"{_safe(r.path.name)}.png"
+            (out / ENVIRONMENT_DIR).mkdir(exist_ok=True)
+            _write_bytes(out / copy, p.read_bytes())
+            md.append(f"- [{scene}, {column}, seed {r.seed}]({copy.as_posix()})")
+        else:
+            md.append(f"- {scene}, {column}: no plot (plots = false)")
     md += ["", "## Runs left out", ""]
     if bad:
         for r in bad:

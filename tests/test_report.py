@@ -161,7 +161,8 @@ def test_write_report_files(results, tmp_path):
               "w2_views.png", "risk_alpha.png", "risk_beta.png"):
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     text = report.read_text()
-    assert "](../scene=alpha,policy=fisherrf,b=0.2,r=1.0,seed=0/plots/environment.png)" in text
+    copy = "environment/scene_alpha_policy_fisherrf_b_0.2_r_1.0_seed_0.png"  # copied: the report folder stands alone
+    assert f"]({copy})" in text and (out / copy).read_bytes() == b"\x89PNG"
     assert "RuntimeError: boom" in text and "scene.mesh: file not found" in text and "non-finite" in text
     for f in ("w2_table1.png", "risk_alpha.png", "table1.csv"):
         assert f"({f})" in text
