@@ -162,7 +162,8 @@ def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None,
     return _build(cls, table, section or "")
 
 
-def _toml_value(v) -> str:
+def toml_value(v) -> str:
+    """``v`` (bool, number, string or list of them) as TOML value text, as ``load_config`` reads it back."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):
@@ -170,8 +171,8 @@ def _toml_value(v) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ConfigError(f"dump_config: cannot write {type(v).__name__} {v!r} as TOML")
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise ConfigError(f"cannot write {type(v).__name__} {v!r} as a TOML value")
 
 
 def dump_config(config, *, section: str | None = None) -> str:
@@ -183,7 +184,7 @@ def dump_config(config, *, section: str | None = None) -> str:
         if dataclasses.is_dataclass(v):
             tables.append((f.name, v))
         elif v is not None:
-            lines.append(f"{f.name} = {_toml_value(v)}")
+            lines.append(f"{f.name} = {toml_value(v)}")
     out = []
     if section:
         out.append(f"[{section}]")

@@ -112,16 +112,11 @@ class Sweep:
 
 # ------------------------------------------------------------------------------------ expansion
 def _literal(v) -> str:
-    """``v`` as a TOML value (what ``--set key=value`` reads back)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a TOML basic string
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_literal(x) for x in v) + "]"
-    raise SweepError(f"cannot use {type(v).__name__} {v!r} as a config value")
+    """``v`` as a TOML value (what ``--set key=value`` reads back); an unsupported type is a SweepError."""
+    try:
+        return _config.toml_value(v)
+    except _config.ConfigError as e:
+        raise SweepError(str(e)) from None
 
 
 def _text(v) -> str:
