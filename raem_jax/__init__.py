@@ -13,7 +13,7 @@ here. ``raem_jax.render`` is the function; its package is ``raem_jax.render`` in
 """
 
 from . import camera, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, report, risk, scenes, sweep
-from ._checks import MissingFileError
+from ._checks import MissingFileError, checked_jit
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
 from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
 from .frames import Frame, read_frames, write_frames
@@ -110,4 +110,5 @@ __all__ = [
     # errors
     "MissingFileError",
     "SweepError",
+    "checked_jit",
 ]

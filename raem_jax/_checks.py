@@ -8,12 +8,15 @@ path, a frame or a PLY).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +26,7 @@ __all__ = [
     "atomic_write",
     "check_number",
     "check_positive_int",
+    "checked_jit",
     "float_leaf",
     "is_traced",
     "pow2_ceil",
@@ -37,6 +41,43 @@ class MissingFileError(FileNotFoundError, ValueError):
 def is_traced(*trees) -> bool:
     """Whether any leaf of ``trees`` is a JAX tracer (we are inside a caller's ``jit``/``vmap``/``grad``)."""
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
+_CHECK_MESSAGE = re.compile(r"EquinoxRuntimeError: (.+)")
+
+
+def checked_jit(fn: Callable, **jit_kwargs) -> Callable:
+    """``fn`` compiled with ``equinox.filter_jit``, whose failed run-time checks raise one-line ``ValueError``s.
+
+    Inside a compiled function an argument check can only run when the values exist, as an
+    ``equinox.error_if`` (a NaN in traced waypoints, a traced ``eps`` outside (0, 1)). Under plain
+    ``jax.jit`` its message reaches the caller inside XLA's callback traceback and a banner; a
+    function compiled with ``checked_jit`` raises the same ``ValueError`` the eager call raises
+    (``"avar: eps must lie in ..."``). As with ``filter_jit``, array leaves are traced and
+    everything else (Python numbers, strings, configs) is static, so a bad Python number fails at
+    trace time, eagerly.
+
+    **Arguments:**
+
+    - ``fn``: the function to compile.
+    - ``jit_kwargs``: passed to ``equinox.filter_jit`` (``donate``, ...).
+
+    **Returns:** the compiled function. It waits for its result, so that a failed check raises at
+    the call (a ``ValueError``; any other error unchanged).
+    """
+    compiled = eqx.filter_jit(fn, **jit_kwargs)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        try:
+            return jax.block_until_ready(compiled(*args, **kwargs))
+        except eqx.EquinoxRuntimeError as e:
+            found = _CHECK_MESSAGE.search(str(e))
+            if found is None:
+                raise
+            raise ValueError(found.group(1).strip()) from None
+
+    return call
 
 
 def float_leaf(x):

@@ -123,3 +123,29 @@ def test_under_filter_jit_python_numbers_are_checked_eagerly():
     with pytest.raises(ValueError, match="eps") as e:
         eqx.filter_jit(lambda eps: risk.avar(1.0, 0.1, eps))(1.5)
     _one_line(e)
+
+
+def test_checked_jit_turns_a_failed_run_time_check_into_the_eager_error():
+    w = np.array([[0.0, 0.0, 0.5], [1.0, 1.0, 0.5]])
+    means, sigmas = np.array([[1.0, 0.0, 0.5], [0.0, 2.0, 0.5]]), np.array([0.1, 0.2])
+    f = rj.checked_jit(lambda w, s, e: risk.path_risk(w, means, s, e))
+    np.testing.assert_allclose(f(jnp.asarray(w), jnp.asarray(sigmas), jnp.asarray(0.1))[0], risk.path_risk(w, means, sigmas, 0.1)[0], rtol=1e-6)
+    bad_w = w.copy()
+    bad_w[0, 1] = np.nan
+    cases = [  # (traced arguments, the eager call's message)
+        ((bad_w, sigmas, 0.1), "path_risk: waypoints contains NaN"),
+        ((w, -sigmas, 0.1), "path_risk: sigmas_or_covariances"),
+        ((w, sigmas, 1.5), "path_risk: eps must lie in the open interval (0, 1)"),
+    ]
+    for args, want in cases:
+        with pytest.raises(ValueError) as eager:
+            risk.path_risk(args[0], means, args[1], args[2])
+        assert _one_line(eager).startswith(want)
+        with pytest.raises(ValueError) as compiled:
+            f(*(jnp.asarray(a) for a in args))
+        assert _one_line(compiled) == str(eager.value)
+    with pytest.raises(ValueError, match="^avar: eps") as e:  # a Python number stays static: checked at trace time
+        rj.checked_jit(lambda eps: risk.avar(1.0, 0.1, eps))(1.5)
+    _one_line(e)
+    with pytest.raises(ZeroDivisionError):  # other errors pass through unchanged
+        rj.checked_jit(lambda x: x / 0)(1)
