@@ -47,7 +47,9 @@ shift || true
 case "$cmd" in
   setup) setup ;;
   demo) setup; exec "$VENV/bin/raem" demo "$@" ;;
-  test) setup; exec "$VENV/bin/python" -m pytest "$@" ;;
+  # one pytest worker per core (RAEM_TEST_WORKERS to change it, 0 for none); a test file stays on one
+  # worker, so its module fixtures and compiled shapes are made once
+  test) setup; exec "$VENV/bin/python" -m pytest -n "${RAEM_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
   lint) setup; exec "$VENV/bin/ruff" check . "$@" ;;
   bench) setup; for b in benchmarks/bench_*.py; do "$VENV/bin/python" "$b" "$@"; done ;;
   *) echo "usage: bash dev.sh {demo|test|lint|setup|bench} [args...]" >&2; exit 2 ;;

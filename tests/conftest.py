@@ -1,9 +1,26 @@
-"""Test-wide settings: float64 available (references run in float64), offscreen EGL for pyrender."""
+"""Test-wide settings: float64 available (references run in float64), offscreen EGL for pyrender,
+and the ``own_checks`` marker (see ``pyproject.toml``)."""
 
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import jax  # noqa: E402
+import jaxtyping  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(autouse=True)
+def _own_checks_without_jaxtyping(request):
+    """Under the ``own_checks`` marker, turn jaxtyping's run-time checks off for the test's duration."""
+    if request.node.get_closest_marker("own_checks") is None:
+        yield
+        return
+    was = jaxtyping.config.jaxtyping_disable
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", was)
