@@ -1,5 +1,6 @@
 """The few helpers every stage shares: tracer tests, float leaves, power-of-two buckets, argument
-checks and the package's error types. Imports nothing from the package, so every module may use it.
+checks, the package's error types and the array-like annotations several modules share. Imports
+nothing from the package, so every module may use it.
 
 Errors a user meets are one line naming the entry point and the argument; the types here are the
 ones shared across modules (a missing file is :class:`MissingFileError` whether it is a mesh, a
@@ -13,16 +14,24 @@ import math
 import os
 import re
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TypeAlias
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Bool, Real
 
 __all__ = [
+    "Means",
     "MissingFileError",
+    "NestedList",
+    "Numbers",
+    "ObstacleMask",
+    "Spread",
+    "Waypoints",
     "atomic_write",
     "check_number",
     "check_positive_int",
@@ -32,6 +41,25 @@ __all__ = [
     "pow2_ceil",
     "pow2_floor",
 ]
+
+
+# --------------------------------------------------------------------------- shared annotations
+# What the entry points that validate their inputs themselves (``np.asarray``, then a one-line
+# ``ValueError`` naming the argument) accept. Real numbers: integers are promoted to the float
+# dtype the function computes in. A Python list's shape cannot be annotated: the function checks it.
+
+#: Numbers as (nested) Python lists or tuples, ``[[0.0, 0.0, 0.5], [1.0, 1.0, 0.5]]``, read with ``np.asarray``.
+NestedList: TypeAlias = Sequence[ArrayLike] | Sequence[Sequence[ArrayLike]] | Sequence[Sequence[Sequence[ArrayLike]]]
+#: Real numbers of any shape (a scalar, an array or a nested list): the elementwise functions.
+Numbers: TypeAlias = Real[ArrayLike, "..."] | NestedList
+#: A path of K waypoints (K, 3), meters.
+Waypoints: TypeAlias = Real[ArrayLike, "k 3"] | NestedList
+#: The centers of N Gaussians (N, 3), meters.
+Means: TypeAlias = Real[ArrayLike, "n 3"] | NestedList
+#: The spread of N Gaussians: isotropic sigmas (N,) or covariances (N, 3, 3).
+Spread: TypeAlias = Real[ArrayLike, " n"] | Real[ArrayLike, "n 3 3"] | NestedList
+#: One flag per Gaussian (N,): bools, or numbers where nonzero is True (``Gaussians.mask`` stores 0/1 floats).
+ObstacleMask: TypeAlias = Bool[ArrayLike, " n"] | Real[ArrayLike, " n"] | NestedList
 
 
 class MissingFileError(FileNotFoundError, ValueError):

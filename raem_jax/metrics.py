@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
+from ._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints
 from .gaussians import Gaussians
 from .risk import map_arrays, path_risk
 from .risk.stats import stats_at_index
@@ -27,7 +28,7 @@ def _w2(mu, sigma, mu_hat, sigma_hat):
     return jnp.hypot(dm, sigma - sigma_hat)
 
 
-def w2_normal(mu: ArrayLike, sigma: ArrayLike, mu_hat: ArrayLike, sigma_hat: ArrayLike) -> Float[Array, "..."]:
+def w2_normal(mu: Numbers, sigma: Numbers, mu_hat: Numbers, sigma_hat: Numbers) -> Float[Array, "..."]:
     """W2(N(mu, sigma^2), N(mu_hat, sigma_hat^2)) = sqrt((mu - mu_hat)^2 + (sigma - sigma_hat)^2)."""
     fn = "w2_normal"
     dt = float_dtype(mu, sigma, mu_hat, sigma_hat)
@@ -37,12 +38,12 @@ def w2_normal(mu: ArrayLike, sigma: ArrayLike, mu_hat: ArrayLike, sigma_hat: Arr
 
 
 def closest_distance(
-    waypoints: Float[ArrayLike, "k 3"],
-    means: Gaussians | Float[ArrayLike, "n 3"],
-    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"] | None = None,
+    waypoints: Waypoints,
+    means: Gaussians | Means,
+    sigmas_or_covariances: Spread | Float[ArrayLike, ""] | None = None,  # a scalar: eps, after a Gaussians
     eps: ArrayLike = 0.1,
     *,
-    obstacle_mask: Bool[ArrayLike, " n"] | None = None,
+    obstacle_mask: ObstacleMask | None = None,
     method: str = "auto",
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
     """(mu_k, sigma_k) of d(p_k, x_i*) for the AV@R-closest Gaussian i* (SPEC 9).
@@ -58,10 +59,10 @@ def closest_distance(
 
 
 def path_w2(
-    mu: Float[ArrayLike, " k"],
-    sigma: Float[ArrayLike, " k"],
-    d_hat: Float[ArrayLike, " k"],
-    sigma_hat: ArrayLike = 1e-3,
+    mu: Real[ArrayLike, " k"] | NestedList,
+    sigma: Real[ArrayLike, " k"] | NestedList,
+    d_hat: Real[ArrayLike, " k"] | NestedList,
+    sigma_hat: Real[ArrayLike, ""] | Real[ArrayLike, " k"] | NestedList = 1e-3,
 ) -> tuple[Float[Array, " k"], Float[Array, ""], Float[Array, ""]]:
     """W2 per waypoint, its mean over waypoints, and the joint sqrt(||mu - d_hat||^2 + ||sigma - sigma_hat||^2)."""
     fn = "path_w2"

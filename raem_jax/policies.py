@@ -34,10 +34,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from . import fisher, risk
-from ._checks import check_number, check_positive_int
+from ._checks import Waypoints, check_number, check_positive_int
 from .camera import Camera
 from .gaussians import Gaussians
 from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
@@ -338,9 +338,7 @@ del _policy
 
 
 # ---------------------------------------------------------------------------------- masks
-def policy_mask(
-    name: str | Policy, gaussians: Gaussians, path: Float[ArrayLike, "k 3"], config: PolicyConfig = PolicyConfig()
-) -> Bool[Array, " n"] | None:
+def policy_mask(name: str | Policy, gaussians: Gaussians, path: Waypoints, config: PolicyConfig = PolicyConfig()) -> Bool[Array, " n"] | None:
     """The Gaussian mask M(p) of a masked policy (SPEC 7); None for an unmasked one."""
     policy = get_policy(name)
     if not policy.masked:
@@ -356,7 +354,7 @@ def policy_mask(
 def select(
     name: str | Policy,
     gaussians: Gaussians,
-    path: Float[ArrayLike, "k 3"],
+    path: Waypoints,
     candidates: Camera | Sequence[Camera],
     state: TrainState | None,
     key: PRNGKeyArray | None,

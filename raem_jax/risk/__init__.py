@@ -49,9 +49,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.scipy.special import ndtri
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
-from .._checks import check_positive_int, pow2_ceil, pow2_floor
+from .._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints, check_positive_int, pow2_ceil, pow2_floor
 from ..gaussians import Gaussians
 from . import search, stats, validate
 from .search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
@@ -93,7 +93,7 @@ __all__ = [
 # --------------------------------------------------------------------------- elementwise risk
 
 
-def kappa(eps: ArrayLike = 0.1) -> Float[Array, "..."]:
+def kappa(eps: Numbers = 0.1) -> Float[Array, "..."]:
     """AV@R multiplier kappa_eps = 1 / (sqrt(2 pi) eps exp(iota^2)), iota = erfinv(2 eps - 1)."""
     e = check_eps("kappa", eps)
     return kappa_of(as_dtype(e, float_dtype(e)))
@@ -107,19 +107,19 @@ def _mu_sigma_eps(fn, mu, sigma, eps, *extra):
     return as_dtype(mu, dt), as_dtype(sigma, dt), as_dtype(e, dt), dt
 
 
-def value_at_risk(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1) -> Float[Array, "..."]:
+def value_at_risk(mu: Numbers, sigma: Numbers, eps: Numbers = 0.1) -> Float[Array, "..."]:
     """Lower-tail VaR_eps(d) = mu + sqrt(2) sigma erfinv(2 eps - 1) of d ~ N(mu, sigma^2)."""
     mu, sigma, e, _ = _mu_sigma_eps("value_at_risk", mu, sigma, eps)
     return mu + sigma * ndtri(e)
 
 
-def avar(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1) -> Float[Array, "..."]:
+def avar(mu: Numbers, sigma: Numbers, eps: Numbers = 0.1) -> Float[Array, "..."]:
     """AV@R_eps(d) = E[d | d < VaR_eps(d)] = mu - kappa_eps sigma of d ~ N(mu, sigma^2)."""
     mu, sigma, e, _ = _mu_sigma_eps("avar", mu, sigma, eps)
     return mu - kappa_of(e) * sigma
 
 
-def levelset_risk(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1, d_s: ArrayLike = 0.5) -> Float[Array, "..."]:
+def levelset_risk(mu: Numbers, sigma: Numbers, eps: Numbers = 0.1, d_s: Numbers = 0.5) -> Float[Array, "..."]:
     """Level-set risk A: 0 if a >= d_s, d_s / a - 1 if 0 < a < d_s, +inf if a <= 0 (a = AV@R)."""
     fn = "levelset_risk"
     ds = check_values(fn, "d_s", real_array(fn, "d_s", d_s), lambda xp, a: ~(xp.isfinite(a) & (a > 0)), "must be positive and finite")
@@ -130,7 +130,7 @@ def levelset_risk(mu: ArrayLike, sigma: ArrayLike, eps: ArrayLike = 0.1, d_s: Ar
     return jnp.where(a >= ds, jnp.zeros_like(a), jnp.where(a > 0, ds / safe - 1, jnp.full_like(a, jnp.inf)))
 
 
-def expected_distance(mu: ArrayLike) -> Float[Array, "..."]:
+def expected_distance(mu: Numbers) -> Float[Array, "..."]:
     """Expected-value risk E[d] = ||mu_i - p|| (the E[d] ablation; the mean of the distance).
 
     The per-waypoint E[d] risk is ``path_risk(waypoints, means, jnp.zeros(n))``: AV@R with
@@ -171,14 +171,14 @@ def map_arrays(fn: str, gaussians_or_means, sigmas_or_covariances, eps, opacitie
 
 
 def path_risk(
-    waypoints: Float[ArrayLike, "k 3"],
-    means: Gaussians | Float[ArrayLike, "n 3"],
-    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"] | None = None,
+    waypoints: Waypoints,
+    means: Gaussians | Means,
+    sigmas_or_covariances: Spread | Float[ArrayLike, ""] | None = None,  # a scalar: eps, after a Gaussians
     eps: ArrayLike = 0.1,
     *,
-    obstacle_mask: Bool[ArrayLike, " n"] | None = None,
+    obstacle_mask: ObstacleMask | None = None,
     robot_radius: ArrayLike = 0.0,
-    opacities: Float[ArrayLike, " n"] | None = None,
+    opacities: Real[ArrayLike, " n"] | NestedList | None = None,
     min_opacity: ArrayLike = 0.0,
     segment_samples: int = 0,
     method: Literal["auto", "pruned", "brute"] = "auto",
@@ -247,7 +247,7 @@ def path_risk(
 
 
 def obstacle_mask(
-    gaussians_or_means: Gaussians | Float[ArrayLike, "n 3"],
+    gaussians_or_means: Gaussians | Means,
     floor_height: ArrayLike | None,
     *,
     margin: ArrayLike = 0.05,
@@ -276,7 +276,7 @@ def obstacle_mask(
     return keep & (as_dtype(m, dt)[:, 2] > as_dtype(fh, dt) + as_dtype(mg, dt))
 
 
-def masking_radius(alpha: Float[ArrayLike, " k"], beta1: ArrayLike = 0.2, beta2: ArrayLike = 1.0) -> Float[Array, " k"]:
+def masking_radius(alpha: Real[ArrayLike, "*k"] | NestedList, beta1: ArrayLike = 0.2, beta2: ArrayLike = 1.0) -> Float[Array, "*k"]:
     """RaEM masking radius r_mask(k) = beta_1 exp(-beta_2 alpha_k); alpha_k = +inf gives 0.
 
     beta_1 > 0 and beta_2 >= 0 (beta_2 = 0 is the uniform radius beta_1).
@@ -292,11 +292,11 @@ def masking_radius(alpha: Float[ArrayLike, " k"], beta1: ArrayLike = 0.2, beta2:
 
 
 def environment_mask(
-    waypoints: Float[ArrayLike, "k 3"],
-    means: Gaussians | Float[ArrayLike, "n 3"],
-    radii: Float[ArrayLike, " k"] | float,
+    waypoints: Waypoints,
+    means: Gaussians | Means,
+    radii: Real[ArrayLike, " k"] | Real[ArrayLike, ""] | NestedList,
     *,
-    obstacle_mask: Bool[ArrayLike, " n"] | None = None,
+    obstacle_mask: ObstacleMask | None = None,
 ) -> Bool[Array, " n"]:
     """Masked environment M(p) = {i : ||mu_i - p_k|| <= r_k for some k}, obstacle Gaussians only.
 

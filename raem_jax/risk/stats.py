@@ -18,10 +18,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.scipy.special import ndtri
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
 from .._backend import rounding_zero
-from .._checks import is_traced
+from .._checks import Means, Spread, Waypoints, is_traced
 from .validate import as_dtype, check_finite, check_points, check_sigma, float_dtype, real_array
 
 __all__ = ["cov_summary", "distance_stats", "eig_extremes", "gaussian_params", "kappa_of", "pair_avar", "pair_stats", "stats_at_index", "sym6"]
@@ -127,9 +127,9 @@ def pair_avar(px, py, pz, gx, gy, gz, params, kap, aniso: bool, zero):
 
 
 def distance_stats(
-    waypoints: Float[ArrayLike, "k 3"],
-    means: Float[ArrayLike, "n 3"],
-    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"],
+    waypoints: Waypoints,
+    means: Means,
+    sigmas_or_covariances: Spread,
 ) -> tuple[Float[Array, "k n"], Float[Array, "k n"]]:
     """Mean ||mu_i - p_k|| and standard deviation of the signed distance d(p_k, x_i) (Lemma 1).
 
@@ -154,9 +154,9 @@ def _distance_stats_jit(p, m, params, aniso):
 
 
 def stats_at_index(
-    waypoints: Float[ArrayLike, "k 3"],
-    means: Float[ArrayLike, "n 3"],
-    sigmas_or_covariances: Float[ArrayLike, " n"] | Float[ArrayLike, "n 3 3"],
+    waypoints: Waypoints,
+    means: Means,
+    sigmas_or_covariances: Spread,
     index: Array,
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
     """(mu_k, sigma_k) of d(p_k, x_i) for the one Gaussian ``i = index[k]`` per waypoint (-1: none).
