@@ -26,8 +26,9 @@ import threading
 
 import numpy as np
 import trimesh
-from jaxtyping import Bool, Float, UInt8
+from jaxtyping import ArrayLike, Bool, Float, Real, UInt8
 
+from ._checks import NestedList
 from .camera import Camera, look_at, stack_cameras
 from .scenes import geometry
 from .scenes.scene import FLOOR_MARGIN, Scene
@@ -282,7 +283,7 @@ def _points(points, name: str) -> np.ndarray:
 
 
 def surface_distance(
-    scene: Scene, points: Float[np.ndarray, "*n 3"], *, include_floor: bool = False, floor_margin: float = FLOOR_MARGIN
+    scene: Scene, points: Real[ArrayLike, "*n 3"] | NestedList, *, include_floor: bool = False, floor_margin: float = FLOOR_MARGIN
 ) -> Float[np.ndarray, "*n"]:
     """Exact distance from each point to the scene's surface (closest point on the triangles).
 
@@ -294,14 +295,14 @@ def surface_distance(
     return geometry.closest_distance(mesh, p.reshape(-1, 3)).reshape(p.shape[:-1])
 
 
-def free_space(scene: Scene, points: Float[np.ndarray, "*n 3"], clearance: float = CLEARANCE) -> Bool[np.ndarray, "*n"]:
+def free_space(scene: Scene, points: Real[ArrayLike, "*n 3"] | NestedList, clearance: float = CLEARANCE) -> Bool[np.ndarray, "*n"]:
     """Points at least ``clearance`` from every surface, floor included (no inside test, SPEC 9)."""
     if not (np.isfinite(clearance) and clearance >= 0):
         raise ValueError(f"free_space: clearance must be a non-negative number, got {clearance}")
     return surface_distance(scene, points, include_floor=True) >= clearance
 
 
-def supported(scene: Scene, points: Float[np.ndarray, "*n 3"], floor_margin: float = FLOOR_MARGIN) -> Bool[np.ndarray, "*n"]:
+def supported(scene: Scene, points: Real[ArrayLike, "*n 3"] | NestedList, floor_margin: float = FLOOR_MARGIN) -> Bool[np.ndarray, "*n"]:
     """Points above the floor whose straight drop first meets a floor face: a robot can stand below them.
 
     This keeps candidate poses inside the scene (outside a room there is no floor) and off tables
@@ -356,7 +357,7 @@ def sample_candidate_cameras(
     scene: Scene,
     n: int,
     *,
-    around: str | Float[np.ndarray, "3"] = "path",
+    around: str | Real[ArrayLike, "3"] | NestedList = "path",
     radius: float = 2.0,
     heights: tuple[float, float] = CAMERA_HEIGHTS,
     clearance: float = CLEARANCE,

@@ -6,7 +6,9 @@ import dataclasses
 
 import numpy as np
 import trimesh
+from jaxtyping import ArrayLike, Real
 
+from .._checks import NestedList
 from . import geometry
 
 __all__ = ["Scene", "ROBOT_HEIGHT", "FLOOR_MARGIN"]
@@ -30,7 +32,7 @@ class Scene:
 
     name: str
     mesh: trimesh.Trimesh
-    path: np.ndarray  # (N, 3) float64, meters, world frame
+    path: Real[ArrayLike, "n 3"] | NestedList  # (N, 3) meters, world frame; stored as a read-only float64 array
     floor_height: float
     floor_source: str = "known"
     source: str = "procedural"
