@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from jaxtyping import Float, UInt8
@@ -28,6 +29,7 @@ from .camera import Camera
 __all__ = [
     "Frame",
     "FrameFileError",
+    "FrameLike",
     "MissingFileError",
     "write_rgb",
     "read_rgb",
@@ -71,6 +73,19 @@ class Frame:
         _check_depth(depth, "Frame.depth", hw)
         object.__setattr__(self, "rgb", rgb)
         object.__setattr__(self, "depth", depth)
+
+
+@runtime_checkable
+class FrameLike(Protocol):
+    """Any object with a frame's ``rgb``, ``depth`` and ``camera`` (a :class:`Frame`, or a user's own type).
+
+    What :meth:`raem_jax.mapping.Mapper.add_frame` reads. ``isinstance`` checks only that the three
+    attributes exist; ``add_frame`` checks their values itself (a one-line ``MappingError``).
+    """
+
+    rgb: UInt8[np.ndarray, "h w 3"]
+    depth: Float[np.ndarray, "h w"]
+    camera: Camera
 
 
 def _check_rgb(rgb: np.ndarray, what, shape=None) -> None:

@@ -35,7 +35,7 @@ import numpy as np
 from .._checks import MissingFileError, atomic_write
 from ..camera import Camera, stack_cameras
 from ..config import dump_config, load_config
-from ..frames import Frame, camera_from_dict, camera_to_dict
+from ..frames import Frame, FrameLike, camera_from_dict, camera_to_dict
 from ..gaussians import MIN_CAPACITY, Gaussians
 from ..render import pair_capacity, render
 from .config import MappingConfig
@@ -172,7 +172,7 @@ class Mapper:
         grow = total > g.capacity  # a new bucket: leave room for the next views (one compile fewer)
         return g.append(new, min_capacity=math.ceil(total * cfg.capacity_headroom) if grow else MIN_CAPACITY)
 
-    def add_frame(self, frame: Frame, *, on_iteration: Callable[[int, float], None] | None = None) -> MappingStep:
+    def add_frame(self, frame: FrameLike, *, on_iteration: Callable[[int, float], None] | None = None) -> MappingStep:
         """Densify from ``frame``, fit the map for ``config.iterations`` steps, prune; the step's record.
 
         ``on_iteration(i, loss)`` is called after every iteration (for progress reports). Raises
