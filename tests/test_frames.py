@@ -54,6 +54,7 @@ def test_frames_directory_round_trip(tmp_path):
     assert not [p for p in tmp_path.rglob("*.tmp")]
 
 
+@pytest.mark.own_checks  # wrong dtypes and sizes: Frame's own errors, not jaxtyping's
 def test_frame_validation():
     f = _frame()
     with pytest.raises(ValueError, match="uint8"):

@@ -111,6 +111,7 @@ def test_rendered_depth_of_unprojected_view_is_close():
     np.testing.assert_allclose(np.asarray(out.depth / out.silhouette)[inner], 3.0, rtol=1e-3)
 
 
+@pytest.mark.own_checks  # rgb and depth of different sizes: unproject's own error, not jaxtyping's "h w"
 def test_unproject_bad_input():
     cam = look_at([0, 0, 1], [0, 1, 1], width=8, height=8)
     with pytest.raises(ValueError, match="do not match"):
@@ -303,14 +304,15 @@ def test_one_compile_per_capacity_bucket(monkeypatch):
 @pytest.mark.parametrize(
     "change, message",
     [
-        (lambda f: Frame.__new__(Frame), "expected a Frame|rgb"),
+        # not frame-like at all (FrameLike, the annotation, refuses them too): add_frame's own error
+        pytest.param(lambda f: Frame.__new__(Frame), "expected a Frame|rgb", marks=pytest.mark.own_checks),
         (lambda f: _Raw(f.rgb[:8], f.depth, f.camera), "rgb must be uint8 of shape"),
         (lambda f: _Raw(f.rgb.astype(np.float32) / 255, f.depth, f.camera), "rgb must be uint8"),
         (lambda f: _Raw(f.rgb, f.depth[:, :8], f.camera), "depth must have shape"),
         (lambda f: _Raw(f.rgb, np.where(f.depth > 0, np.nan, 0).astype(np.float32), f.camera), "NaN"),
         (lambda f: _Raw(f.rgb, -f.depth, f.camera), "non-negative"),
         (lambda f: _Raw(f.rgb, f.depth, _camera(EYES[0], 8)), "shape"),
-        (lambda f: "frame.png", "expected a Frame"),
+        pytest.param(lambda f: "frame.png", "expected a Frame", marks=pytest.mark.own_checks),
     ],
 )
 def test_bad_frames_are_refused_and_leave_the_state(change, message):

@@ -96,14 +96,15 @@ _BAD = [
     ("sigma_hat", lambda: metrics.w2_normal(1.0, 0.1, 1.0, np.nan)),
     ("d_hat", lambda: metrics.path_w2(np.ones(3), np.zeros(3), np.array([1.0, np.nan, 1.0]))),
     ("sigma_hat", lambda: metrics.path_w2(np.ones(3), np.zeros(3), np.ones(3), -1e-3)),
-    ("same shape", lambda: metrics.path_w2(np.ones(3), np.zeros(2), np.ones(3))),
-    ("sigma_hat", lambda: metrics.path_w2(np.ones(3), np.zeros(3), np.ones(3), np.ones(2))),
+    # these two shapes disagree with the annotations too: jaxtyping's check would answer first (own_checks)
+    pytest.param("same shape", lambda: metrics.path_w2(np.ones(3), np.zeros(2), np.ones(3)), marks=pytest.mark.own_checks),
+    pytest.param("sigma_hat", lambda: metrics.path_w2(np.ones(3), np.zeros(3), np.ones(3), np.ones(2)), marks=pytest.mark.own_checks),
     ("waypoints", lambda: metrics.closest_distance(np.full((2, 3), np.nan), np.zeros((4, 3)), np.ones(4))),
     ("eps", lambda: metrics.closest_distance(np.ones((2, 3)), np.zeros((4, 3)), np.ones(4), 0.0)),
 ]
 
 
-@pytest.mark.parametrize("name,call", _BAD, ids=[f"{i}-{b[0]}" for i, b in enumerate(_BAD)])
+@pytest.mark.parametrize("name,call", _BAD, ids=[f"{i}-{getattr(b, 'values', b)[0]}" for i, b in enumerate(_BAD)])
 def test_bad_input_raises(name, call):
     with pytest.raises(ValueError, match=name):
         call()

@@ -129,6 +129,12 @@ def test_anisotropic_option_and_dtype(tmp_path):
     assert not dropped.is_anisotropic and dropped.dtype == jnp.float32 and dropped.rgb.dtype == jnp.float32
     mean_scales = np.asarray(load_ply(aniso).log_scales)
     np.testing.assert_allclose(np.asarray(dropped.log_scales), mean_scales, atol=1e-6)
+
+
+@pytest.mark.own_checks  # a str where the annotation says bool | "auto": load_ply's own error, not beartype's
+def test_anisotropic_option_bad_value(tmp_path):
+    iso = tmp_path / "iso.ply"
+    save_ply(iso, _random_scene(np.random.default_rng(2), 8))
     with pytest.raises(ValueError, match="anisotropic"):
         load_ply(iso, anisotropic="yes")
 

@@ -499,6 +499,17 @@ def _with(a, idx, v):
     return a
 
 
+def _own(name, call):
+    """A wrong shape or option that the annotations state too: under jaxtyping's pytest option its
+    ``TypeCheckError`` would come first, so the case runs with those checks off (``own_checks``)."""
+    return pytest.param(name, call, marks=pytest.mark.own_checks)
+
+
+def _case_id(i, case):
+    name = getattr(case, "values", case)[0]  # a (name, call) tuple or a pytest.param
+    return f"{i}-{name.split('.')[0]}"
+
+
 _BAD = [
     ("eps", lambda: risk.avar(1.0, 0.1, 0.0)),
     ("eps", lambda: risk.avar(1.0, 0.1, 1.0)),
@@ -515,24 +526,24 @@ _BAD = [
     ("d_s", lambda: risk.levelset_risk(1.0, 0.1, 0.1, 0.0)),
     ("waypoints", lambda: risk.path_risk(_with(_W, (0, 1), np.nan), _M, _S)),
     ("waypoints", lambda: risk.path_risk(_with(_W, (1, 2), np.inf), _M, _S)),
-    ("waypoints", lambda: risk.path_risk(np.ones((2, 2)), _M, _S)),
+    _own("waypoints", lambda: risk.path_risk(np.ones((2, 2)), _M, _S)),
     ("means", lambda: risk.path_risk(_W, _with(_M, (3, 0), np.nan), _S)),
-    ("means", lambda: risk.distance_stats(_W, np.ones(5), _S)),
+    _own("means", lambda: risk.distance_stats(_W, np.ones(5), _S)),
     ("sigmas_or_covariances", lambda: risk.path_risk(_W, _M, _with(_S, 2, -0.1))),
     ("sigmas_or_covariances", lambda: risk.path_risk(_W, _M, _with(_S, 2, np.nan))),
-    ("sigmas_or_covariances", lambda: risk.path_risk(_W, _M, np.full(4, 0.1))),
-    ("sigmas_or_covariances", lambda: risk.distance_stats(_W, _M, np.ones((5, 3)))),
+    _own("sigmas_or_covariances", lambda: risk.path_risk(_W, _M, np.full(4, 0.1))),
+    _own("sigmas_or_covariances", lambda: risk.distance_stats(_W, _M, np.ones((5, 3)))),
     ("sigmas_or_covariances.*symmetric", lambda: risk.path_risk(_W, _M, _with(_bad_cov, (1, 0, 1), 0.5))),
     ("sigmas_or_covariances.*positive semi-definite", lambda: risk.path_risk(_W, _M, _with(_bad_cov, (1, 2, 2), -0.1))),
     ("sigmas_or_covariances.*positive semi-definite", lambda: risk.distance_stats(_W, _M, np.tile([[1, 2, 0], [2, 1, 0], [0, 0, 1.0]], (5, 1, 1)))),
     ("sigmas_or_covariances", lambda: risk.path_risk(_W, _M, _with(_bad_cov, (0, 0, 0), np.inf))),
-    ("obstacle_mask", lambda: risk.path_risk(_W, _M, _S, obstacle_mask=np.ones(4, bool))),
+    _own("obstacle_mask", lambda: risk.path_risk(_W, _M, _S, obstacle_mask=np.ones(4, bool))),
     ("robot_radius", lambda: risk.path_risk(_W, _M, _S, robot_radius=-0.1)),
     ("min_opacity", lambda: risk.path_risk(_W, _M, _S, min_opacity=0.2)),
     ("opacities", lambda: risk.path_risk(_W, _M, _S, opacities=np.full(5, 1.5), min_opacity=0.2)),
-    ("opacities", lambda: risk.path_risk(_W, _M, _S, opacities=np.full(3, 0.5))),
+    _own("opacities", lambda: risk.path_risk(_W, _M, _S, opacities=np.full(3, 0.5))),
     ("segment_samples", lambda: risk.path_risk(_W, _M, _S, segment_samples=-1)),
-    ("method", lambda: risk.path_risk(_W, _M, _S, method="fast")),
+    _own("method", lambda: risk.path_risk(_W, _M, _S, method="fast")),
     ("block_size", lambda: risk.path_risk(_W, _M, _S, block_size=0)),
     ("floor_height", lambda: risk.obstacle_mask(_M, np.nan)),
     ("margin", lambda: risk.obstacle_mask(_M, 0.0, margin=-1.0)),
@@ -542,13 +553,13 @@ _BAD = [
     ("beta2", lambda: risk.masking_radius(0.1, 0.2, -1.0)),
     ("radii", lambda: risk.environment_mask(_W, _M, np.array([0.1, np.nan]))),
     ("radii", lambda: risk.environment_mask(_W, _M, -0.1)),
-    ("radii", lambda: risk.environment_mask(_W, _M, np.ones(3))),
+    _own("radii", lambda: risk.environment_mask(_W, _M, np.ones(3))),
     ("waypoints", lambda: risk.environment_mask(_with(_W, (0, 0), np.nan), _M, 0.1)),
-    ("obstacle_mask", lambda: risk.environment_mask(_W, _M, 0.1, obstacle_mask=np.ones(6, bool))),
+    _own("obstacle_mask", lambda: risk.environment_mask(_W, _M, 0.1, obstacle_mask=np.ones(6, bool))),
 ]
 
 
-@pytest.mark.parametrize("name,call", _BAD, ids=[f"{i}-{b[0].split('.')[0]}" for i, b in enumerate(_BAD)])
+@pytest.mark.parametrize("name,call", _BAD, ids=[_case_id(i, b) for i, b in enumerate(_BAD)])
 def test_bad_input_raises_value_error_naming_the_argument(name, call):
     with pytest.raises(ValueError, match=name):
         call()
