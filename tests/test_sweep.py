@@ -261,7 +261,14 @@ def test_process_pool_gives_the_in_process_metrics(one_run, tmp_path):
 def test_ray_backend_gives_the_local_metrics(one_run, tmp_path):
     ray = pytest.importorskip("ray")
     path, here, ref = one_run
-    ray.init(num_cpus=2, include_dashboard=False)
+    for attempt in range(3):  # Ray waits a fixed 30 s for its node to register: a loaded machine can miss it
+        try:
+            ray.init(num_cpus=2, include_dashboard=False)
+            break
+        except Exception as e:
+            ray.shutdown()
+            if attempt == 2 or "timed out during startup" not in str(e):
+                raise
     try:
         rows = run_sweep(path, tmp_path / "ray", backend="ray")
     finally:
