@@ -15,6 +15,8 @@ from raem_jax import cli, risk
 from raem_jax.experiment import protocol
 from raem_jax.scenes.load import up_rotation
 
+pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
+
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "experiments" / "configs" / "quick.toml"
 TINY = ["--set", "protocol.stage1_views=1", "--set", "protocol.stage2_views=0", "--set", "protocol.stage1_candidates=4"]

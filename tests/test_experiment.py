@@ -23,6 +23,8 @@ from raem_jax.experiment import (
 from raem_jax.groundtruth import surface_distance
 from raem_jax.scenes import procedural
 
+pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
+
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 QUICK = CONFIGS / "quick.toml"
 #: A one-selection protocol at the quick config's resolution (shares its compiled functions).

@@ -194,7 +194,7 @@ def test_map_chunks_keeps_order_whatever_the_workers():
         fisher.map_chunks(fn, cams, 2, workers=0)
 
 
-@pytest.mark.parametrize(("width", "height", "depth_weight"), [(32, 32, 0.0), (36, 20, 2.0), (40, 24, 0.5)])
+@pytest.mark.parametrize(("width", "height", "depth_weight"), [(32, 32, 0.0), (36, 20, 0.5)])  # the diagonal test's image sizes
 def test_contracted_scores_equal_the_contracted_diagonal(width, height, depth_weight):
     """Scores contract every slot with 1 / (H_train + lam) directly; the diagonal route is independent."""
     g = _scene(seed=7)

@@ -4,6 +4,9 @@ import re
 from pathlib import Path
 
 import jax.numpy as jnp
+import pytest
+
+pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

@@ -18,6 +18,8 @@ from raem_jax import cli
 from raem_jax.experiment import load_experiment_config, stage1_key
 from raem_jax.sweep import SweepError, load_sweep, run_sweep
 
+pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 MICRO = """\
