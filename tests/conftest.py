@@ -12,18 +12,23 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 
-@pytest.fixture(autouse=True)
-def _own_checks_without_jaxtyping(request):
-    """Under the ``own_checks`` marker, turn jaxtyping's run-time checks off for the test's duration."""
-    if request.node.get_closest_marker("own_checks") is None:
+def _under_marker(request, marker: str, option: str, value: bool, config):
+    """While the test (or module) carries ``marker``, set ``config``'s ``option`` to ``value``."""
+    if request.node.get_closest_marker(marker) is None:
         yield
         return
-    was = jaxtyping.config.jaxtyping_disable
-    jaxtyping.config.update("jaxtyping_disable", True)
+    was = getattr(config, option)
+    config.update(option, value)
     try:
         yield
     finally:
-        jaxtyping.config.update("jaxtyping_disable", was)
+        config.update(option, was)
+
+
+@pytest.fixture(autouse=True)
+def _own_checks_without_jaxtyping(request):
+    """Under the ``own_checks`` marker, turn jaxtyping's run-time checks off for the test's duration."""
+    yield from _under_marker(request, "own_checks", "jaxtyping_disable", True, jaxtyping.config)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -33,12 +38,4 @@ def _user_precision(request):
     The experiment, the sweeps, the CLI and the README run the way a user's process does: their maps
     take JAX's default float, float32, as in ``raem run``; with x64 on they would be float64 maps.
     """
-    if request.node.get_closest_marker("user_precision") is None:
-        yield
-        return
-    was = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", False)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", was)
+    yield from _under_marker(request, "user_precision", "jax_enable_x64", False, jax.config)

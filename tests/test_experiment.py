@@ -6,6 +6,7 @@ import math
 import tomllib
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -76,6 +77,11 @@ def small_run(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------------ end to end
+def test_runs_with_user_precision():
+    """This module runs as a user's process does (x64 off, conftest), so the quick run's map is float32."""
+    assert not jax.config.jax_enable_x64
+
+
 def test_quick_run_outputs(quick_run):
     config, out, res = quick_run
     prot = config.protocol
