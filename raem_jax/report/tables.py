@@ -1,0 +1,264 @@
+"""Collecting run directories, the statistics and Tables I and II as rows (``raem_jax.report``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "ABSENT", "FLOOR", "METRICS", "PAIRS", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
+    "paired_comparison", "raem_column", "scenes_of", "table1", "table2", "table2_columns", "usable_runs",
+]
+
+#: Table I: (baseline policy, RaEM policy) pairs, and the floor.
+PAIRS = (("fisherrf", "raem_fisherrf"), ("ray_entropy", "raem_ray_entropy"))
+FLOOR = "random"
+PAPER_BETA1 = 0.2
+#: Table II's columns, in order.
+TABLE2 = (
+    *(f"uniform_radius r={r:g}" for r in (3, 2, 1, 0.5, 0.1)),
+    *(f"raem_fisherrf b1={b:g}" for b in (0.2, 0.5, 1, 2, 3)),
+    "expected_distance",
+)
+METRICS = ("w2_mean", "w2_joint")
+ABSENT = "–"
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportRun:
+    """One run directory as the report sees it: where, what ran (scene, column, seed), how it ended."""
+
+    path: Path
+    scene: str | None
+    policy: str | None
+    column: str | None
+    seed: int | None
+    status: str  # "ok", "failed", "unfinished", "non-finite"
+    metrics: dict | None = None
+    error: str | None = None
+    config_text: str | None = None
+
+
+def column_of(policy: str, beta1: float = 0.2, beta2: float = 1.0, radius: float = 1.0) -> str:
+    """The report's column of a run of ``policy`` with these parameters (module docstring)."""
+    if policy == "uniform_radius":
+        return f"uniform_radius r={radius:g}"
+    if policy.startswith("raem_"):
+        return f"{policy} b1={beta1:g}" + ("" if beta2 == 1.0 else f",b2={beta2:g}")
+    return policy
+
+
+def as_float(x) -> float:
+    if isinstance(x, str):  # run directories write non-finite floats as strings
+        return float(x)
+    return float(x) if x is not None else math.nan
+
+
+def _run_from_dir(d: Path) -> ReportRun:
+    text = (d / "config.toml").read_text()
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        return ReportRun(d, None, None, None, None, "failed", error=f"config.toml is not valid TOML: {e}")
+    pol, scene = doc.get("policy", {}), doc.get("scene", {})
+    policy = pol.get("name", "raem_fisherrf")
+    column = column_of(policy, pol.get("beta1", 0.2), pol.get("beta2", 1.0), pol.get("radius", 1.0))
+    scene_name = scene.get("name") or (Path(scene["mesh"]).stem if "mesh" in scene else "default")
+    seed = doc.get("seed", 0)
+    mfile = d / "metrics.json"
+    if not mfile.is_file():
+        return ReportRun(d, scene_name, policy, column, seed, "unfinished", config_text=text)
+    try:
+        m = json.loads(mfile.read_text())
+    except json.JSONDecodeError as e:
+        return ReportRun(d, scene_name, policy, column, seed, "failed", error=f"metrics.json is not valid JSON: {e}", config_text=text)
+    scene_name = m.get("scene", scene_name)
+    if not all(math.isfinite(as_float(m.get(k))) for k in METRICS):
+        return ReportRun(d, scene_name, policy, column, seed, "non-finite", m, config_text=text)
+    return ReportRun(d, scene_name, policy, column, seed, "ok", m, config_text=text)
+
+
+def collect_runs(dirs: Sequence) -> list[ReportRun]:
+    """Every run under ``dirs`` (run directories, or folders holding them at any depth), in path order.
+
+    Arguments:
+        dirs: sweep output directories or run directories.
+
+    Returns:
+        One :class:`ReportRun` per run directory (a folder with ``config.toml``), plus one per run
+        that a ``sweep.json`` lists as failed without a run directory. Raises ``ValueError`` for a
+        path that is not a directory or holds no run.
+    """
+    runs: list[ReportRun] = []
+    seen: set[Path] = set()
+    for top in map(Path, dirs):
+        if not top.is_dir():
+            raise ValueError(f"{top}: not a directory")
+        found = [top / "config.toml"] if (top / "config.toml").is_file() else sorted(top.rglob("config.toml"))
+        errors = {}
+        for sj in [top / "sweep.json", *sorted(top.rglob("sweep.json"))]:
+            if sj.is_file() and sj not in seen:
+                seen.add(sj)
+                try:
+                    for row in json.loads(sj.read_text()).get("runs", []):
+                        errors[(sj.parent / row["run"]).resolve()] = row
+                except (json.JSONDecodeError, KeyError, AttributeError, TypeError):
+                    pass
+        dirs_found = {c.parent.resolve() for c in found}
+        if not found and not errors:
+            raise ValueError(f"{top}: holds no run directory (no config.toml) and no sweep.json")
+        for c in found:
+            d = c.parent
+            if d.resolve() in seen:
+                continue
+            seen.add(d.resolve())
+            run = _run_from_dir(d)
+            row = errors.get(d.resolve())
+            if run.status == "unfinished" and row and row.get("status") == "failed":
+                run = dataclasses.replace(run, status="failed", error=row.get("error"))
+            runs.append(run)
+        for d, row in errors.items():
+            if d not in dirs_found and row.get("status") == "failed" and d not in seen:
+                seen.add(d)
+                runs.append(ReportRun(d, row.get("scene"), row.get("policy"), None, row.get("seed"), "failed", error=row.get("error")))
+    return runs
+
+
+# ------------------------------------------------------------------------------------ statistics
+def mean_ci(x) -> dict:
+    """``n``, ``mean`` and the 95 % Student-t half-width ``ci`` (None for n < 2) of the values ``x``."""
+    from scipy import stats
+
+    x = np.asarray(x, np.float64)
+    n = len(x)
+    if n == 0:
+        return {"n": 0, "mean": None, "ci": None}
+    mean = float(x.mean())
+    ci = float(stats.t.ppf(0.975, n - 1) * x.std(ddof=1) / math.sqrt(n)) if n > 1 else None
+    return {"n": n, "mean": mean, "ci": ci}
+
+
+def paired_comparison(base, raem) -> dict:
+    """The paired comparison of equal-length ``base`` and ``raem`` values (module docstring).
+
+    Returns:
+        ``n``, ``diff`` (mean of ``base - raem``), ``diff_ci`` (95 % half-width), ``p`` (two-sided
+        paired t-test; None for n < 2 or zero spread), ``wins`` (pairs with ``raem < base``),
+        ``reduction_pct`` (``100 diff / mean(base)``).
+    """
+    from scipy import stats
+
+    b, r = np.asarray(base, np.float64), np.asarray(raem, np.float64)
+    d = mean_ci(b - r)
+    p = None
+    if len(b) > 1:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pv = float(stats.ttest_rel(b, r).pvalue)
+        p = pv if math.isfinite(pv) else None
+    red = 100.0 * d["mean"] / float(b.mean()) if len(b) and b.mean() != 0 else None
+    return {"n": d["n"], "diff": d["mean"], "diff_ci": d["ci"], "p": p, "wins": int(np.sum(r < b)), "reduction_pct": red}
+
+
+def usable_runs(runs: Sequence[ReportRun]) -> tuple[list[ReportRun], list[str]]:
+    """The ok runs with one per (scene, column, seed) (the first), and notes on conflicting duplicates."""
+    keep, notes, by_key = [], [], {}
+    for r in runs:
+        if r.status != "ok":
+            continue
+        key = (r.scene, r.column, r.seed)
+        if key in by_key:
+            if by_key[key].config_text != r.config_text:
+                notes.append(f"{r.path} repeats scene {r.scene}, {r.column}, seed {r.seed} with another config; "
+                             f"{by_key[key].path} is used")
+            continue
+        by_key[key] = r
+        keep.append(r)
+    return keep, notes
+
+
+def scenes_of(runs) -> list[str]:
+    return list(dict.fromkeys(r.scene for r in runs))
+
+
+def _values(runs, scene, column, metric) -> dict:
+    """seed -> value of ``metric`` for the runs of ``column`` on ``scene`` (None: every scene)."""
+    return {(r.scene, r.seed): as_float(r.metrics[metric]) for r in runs if r.column == column and (scene is None or r.scene == scene)}
+
+
+def raem_column(runs, policy: str) -> str | None:
+    """Table I's RaEM column: the paper's beta1 = 0.2 (beta2 = 1) when it ran, else the one with most runs."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        if r.policy == policy:
+            counts[r.column] = counts.get(r.column, 0) + 1
+    paper = column_of(policy, PAPER_BETA1)
+    if paper in counts or not counts:
+        return paper
+    return max(sorted(counts), key=lambda c: counts[c])
+
+
+def table1(runs: Sequence[ReportRun]) -> list[dict]:
+    """Table I's rows: per metric, scene (then ``overall``) and pair, the baseline, RaEM and floor statistics.
+
+    Arguments:
+        runs: from :func:`collect_runs` (only ``ok`` runs count; one per scene, column and seed).
+
+    Returns:
+        Dicts with ``metric``, ``scene``, ``baseline``, ``raem`` (column names), ``baseline_stats``
+        and ``raem_stats`` and ``random_stats`` (:func:`mean_ci`), ``paired``
+        (:func:`paired_comparison`, or None without pairs).
+    """
+    ok, _ = usable_runs(runs)
+    rows = []
+    for metric in METRICS:
+        for scene in [*scenes_of(ok), None]:
+            for base, raem_policy in PAIRS:
+                raem = raem_column(ok, raem_policy)
+                b, r = _values(ok, scene, base, metric), _values(ok, scene, raem, metric)
+                keys = [k for k in b if k in r]
+                rows.append({
+                    "metric": metric,
+                    "scene": scene or "overall",
+                    "baseline": base,
+                    "raem": raem,
+                    "baseline_stats": mean_ci(list(b.values())),
+                    "raem_stats": mean_ci(list(r.values())),
+                    "random_stats": mean_ci(list(_values(ok, scene, FLOOR, metric).values())),
+                    "paired": paired_comparison([b[k] for k in keys], [r[k] for k in keys]) if keys else None,
+                })
+    return rows
+
+
+def table2_columns(runs) -> list[str]:
+    extra = sorted({r.column for r in runs if r.policy in ("uniform_radius", "raem_fisherrf", "expected_distance")} - set(TABLE2))
+    return [*TABLE2, *extra]
+
+
+def table2(runs: Sequence[ReportRun]) -> list[dict]:
+    """Table II's rows: per column (:data:`TABLE2`, then any other radius or beta1 that ran) and scene (then ``overall``).
+
+    Returns:
+        Dicts with ``column``, ``scene``, ``w2_mean`` and ``w2_joint`` (:func:`mean_ci`),
+        ``empty_steps`` and ``stage2_steps`` (summed over the runs; None without runs) and
+        ``runs_with_empty`` (runs with at least one empty mask).
+    """
+    ok, _ = usable_runs(runs)
+    rows = []
+    for column in table2_columns(ok):
+        for scene in [*scenes_of(ok), None]:
+            sel = [r for r in ok if r.column == column and (scene is None or r.scene == scene)]
+            rows.append({
+                "column": column,
+                "scene": scene or "overall",
+                **{m: mean_ci([as_float(r.metrics[m]) for r in sel]) for m in METRICS},
+                "empty_steps": sum(len(r.metrics.get("mask_empty_steps", [])) for r in sel) if sel else None,
+                "stage2_steps": sum(len(r.metrics.get("mask_sizes_stage2", [])) for r in sel) if sel else None,
+                "runs_with_empty": sum(bool(r.metrics.get("mask_empty_steps")) for r in sel) if sel else None,
+            })
+    return rows

@@ -1,0 +1,247 @@
+"""``write_report``: the tables as CSV and Markdown, the plots and one ``report.md`` that links them (``raem report``)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+
+from .._checks import atomic_write
+from .plots import plot_points, plot_risk, plot_views
+from .tables import (
+    ABSENT,
+    FLOOR,
+    METRICS,
+    PAIRS,
+    as_float,
+    collect_runs,
+    raem_column,
+    scenes_of,
+    table1,
+    table2,
+    table2_columns,
+    usable_runs,
+)
+
+__all__ = ["write_report"]
+
+
+# ------------------------------------------------------------------------------------ writing
+def _fmt(x, digits=4) -> str:
+    return ABSENT if x is None else f"{x:.{digits}f}"
+
+
+def _cell(s: dict) -> str:
+    if not s["n"]:
+        return ABSENT
+    ci = f" ± {s['ci']:.4f}" if s["ci"] is not None else ""
+    return f"{s['mean']:.4f}{ci} ({s['n']})"
+
+
+def _csv(header, rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for row in rows:
+        w.writerow(["" if v is None else (repr(v) if isinstance(v, float) else v) for v in row])
+    return buf.getvalue()
+
+
+#: The report's subfolder holding a copy of each linked run's ``plots/environment.png``.
+ENVIRONMENT_DIR = "environment"
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+TABLE1_CSV = ("metric", "scene", "baseline", "raem", "baseline_n", "baseline_mean", "baseline_ci", "raem_n", "raem_mean", "raem_ci",
+              "pairs", "diff_mean", "diff_ci", "p_value", "raem_wins", "reduction_pct", "random_n", "random_mean", "random_ci")
+TABLE2_CSV = ("column", "scene", "n", "w2_mean", "w2_mean_ci", "w2_joint", "w2_joint_ci", "empty_steps", "stage2_steps", "runs_with_empty")
+
+
+def _table1_csv(rows) -> str:
+    out = []
+    for r in rows:
+        b, x, f, p = r["baseline_stats"], r["raem_stats"], r["random_stats"], r["paired"] or {}
+        out.append([r["metric"], r["scene"], r["baseline"], r["raem"], b["n"], b["mean"], b["ci"], x["n"], x["mean"], x["ci"],
+                    p.get("n", 0), p.get("diff"), p.get("diff_ci"), p.get("p"), p.get("wins"), p.get("reduction_pct"),
+                    f["n"], f["mean"], f["ci"]])
+    return _csv(TABLE1_CSV, out)
+
+
+def _table2_csv(rows) -> str:
+    out = []
+    for r in rows:
+        m, j = r["w2_mean"], r["w2_joint"]
+        out.append([r["column"], r["scene"], m["n"], m["mean"], m["ci"], j["mean"], j["ci"], r["empty_steps"], r["stage2_steps"], r["runs_with_empty"]])
+    return _csv(TABLE2_CSV, out)
+
+
+def _table1_md(rows, metric) -> str:
+    lines = [
+        "| scene | baseline | RaEM | reduction | paired Δ (baseline − RaEM) [95 % CI] | p | RaEM lower | random (floor) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["metric"] != metric:
+            continue
+        p = r["paired"]
+        if p:
+            ci = f" ± {p['diff_ci']:.4f}" if p["diff_ci"] is not None else ""
+            diff = f"{p['diff']:+.4f}{ci}"
+            red = ABSENT if p["reduction_pct"] is None else f"{p['reduction_pct']:+.1f} %"
+            pv = ABSENT if p["p"] is None else f"{p['p']:.3g}"
+            wins = f"{p['wins']} / {p['n']}"
+        else:
+            diff = red = pv = wins = ABSENT
+        lines.append(f"| {r['scene']} | {r['baseline']}: {_cell(r['baseline_stats'])} | {r['raem']}: {_cell(r['raem_stats'])} "
+                     f"| {red} | {diff} | {pv} | {wins} | {_cell(r['random_stats'])} |")
+    return "\n".join(lines)
+
+
+def _table2_md(rows, scenes) -> str:
+    head = "| column | W2 mean, all scenes | empty mask (stage-2 steps) | " + " | ".join(f"{s}" for s in scenes) + " |"
+    lines = [head, "|---" * (3 + len(scenes)) + "|"]
+    by = {(r["column"], r["scene"]): r for r in rows}
+    for column in dict.fromkeys(r["column"] for r in rows):
+        o = by[(column, "overall")]
+        if o["stage2_steps"]:
+            empty = f"{o['empty_steps']} / {o['stage2_steps']} ({100 * o['empty_steps'] / o['stage2_steps']:.0f} %)"
+        else:
+            empty = ABSENT
+        cells = " | ".join(_cell(by[(column, s)]["w2_mean"]) for s in scenes)
+        lines.append(f"| {column} | {_cell(o['w2_mean'])} | {empty} | {cells} |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------ the report
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
+
+
+def write_report(dirs: Sequence, out_dir=None) -> Path:
+    """Write Tables I and II (CSV, Markdown), the plots and ``report.md`` for the runs under ``dirs``.
+
+    Arguments:
+        dirs: sweep or run directories (:func:`collect_runs`).
+        out_dir: where to write (default: ``report/`` in the first of ``dirs``).
+
+    Returns:
+        The path of ``report.md``. Files: ``table1.csv``, ``table1.md``, ``table2.csv``,
+        ``table2.md``, ``runs.csv`` (every run with its status), ``w2_table1.png``,
+        ``w2_table2.png``, ``risk_<scene>.png``, ``w2_views.png`` and ``environment/<run>.png`` (a
+        copy of the first seed's masked-environment plot per scene and column). Raises ``ValueError`` for a
+        directory that holds no run; a failed run is listed, never an error.
+    """
+    if not dirs:
+        raise ValueError("report: give at least one directory")
+    runs = collect_runs(dirs)
+    out = Path(out_dir) if out_dir is not None else Path(dirs[0]) / "report"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    ok, notes = usable_runs(runs)
+    scenes = scenes_of(ok)
+    t1, t2 = table1(runs), table2(runs)
+    _write_text(out / "table1.csv", _table1_csv(t1))
+    _write_text(out / "table2.csv", _table2_csv(t2))
+    t1_md = "\n\n".join(f"**{m}**\n\n{_table1_md(t1, m)}" for m in METRICS)
+    t2_md = _table2_md(t2, scenes)
+    _write_text(out / "table1.md", t1_md + "\n")
+    _write_text(out / "table2.md", t2_md + "\n")
+    _write_text(out / "runs.csv", _csv(("run", "status", "scene", "column", "seed", "w2_mean", "w2_joint", "error"), [
+        [os.path.relpath(r.path, out), r.status, r.scene, r.column, r.seed,
+         as_float(r.metrics["w2_mean"]) if r.metrics else None, as_float(r.metrics["w2_joint"]) if r.metrics else None, r.error]
+        for r in runs]))
+
+    t1_cols = [c for c in (FLOOR, *(x for b, p in PAIRS for x in (b, raem_column(ok, p)))) if any(r.column == c for r in ok)]
+    t2_cols = [c for c in table2_columns(ok) if any(r.column == c for r in ok)]
+    plots = []
+    if scenes and t1_cols:
+        plot_points(out / "w2_table1.png", ok, scenes, t1_cols, "Table I: W2 mean per policy (grey: seeds; blue: mean, 95 % CI)")
+        plots.append(("W2 per policy and scene (Table I)", "w2_table1.png"))
+    if scenes and t2_cols:
+        plot_points(out / "w2_table2.png", ok, scenes, t2_cols, "Table II: W2 mean per radius rule (grey: seeds; blue: mean, 95 % CI)")
+        plots.append(("W2 per radius rule and scene (Table II)", "w2_table2.png"))
+    all_cols = list(dict.fromkeys([*t1_cols, *t2_cols]))
+    if scenes and all_cols:
+        plot_views(out / "w2_views.png", ok, scenes, all_cols)
+        plots.append(("W2 against the number of views", "w2_views.png"))
+        for s in scenes:
+            plot_risk(out / f"risk_{_safe(s)}.png", ok, s, all_cols)
+            plots.append((f"risk along the path against the true clearance: {s}", f"risk_{_safe(s)}.png"))
+
+    protocols = set()
+    for r in ok:
+        doc = tomllib.loads(r.config_text)
+        for k in ("policy", "seed", "scene"):
+            doc.pop(k, None)
+        protocols.add(json.dumps(doc, sort_keys=True))
+    bad = [r for r in runs if r.status != "ok"]
+    md = [
+        "# Sweep report",
+        "",
+        f"Inputs: {', '.join(f'`{d}`' for d in dirs)}. {len(runs)} runs: {len(ok)} used, {len(bad)} failed, unfinished "
+        f"or non-finite (listed below). Scenes: {', '.join(scenes) or 'none'}.",
+        "",
+    ]
+    if len(protocols) > 1:
+        md += [f"**Warning:** the runs use {len(protocols)} different protocols (config apart from scene, policy and seed); "
+               "the tables mix them.", ""]
+    md += [f"Note: {n}" for n in notes] + ([""] if notes else [])
+    md += [
+        "Each cell: mean ± 95 % Student-t half-width over seeds (n runs); `–`: no runs (or no interval for n = 1). "
+        "Paired: runs of the same scene and seed; Δ = baseline − RaEM (positive: RaEM lower), p from the two-sided "
+        "paired t-test, reduction = 100 Δ / baseline mean over the pairs. Overall: every scene and seed pooled.",
+        "",
+        "## Table I: W2 of the robot's risk, FisherRF and ray entropy against RaEM",
+        "",
+        t1_md,
+        "",
+        "CSV: [table1.csv](table1.csv).",
+        "",
+        "## Table II: radius rules (RaEM-FisherRF stage 2)",
+        "",
+        "W2 mean per column; empty mask: stage-2 steps whose mask held no Gaussian (the policy fell back to the unmasked score).",
+        "",
+        t2_md,
+        "",
+        "CSV: [table2.csv](table2.csv) (W2 joint too).",
+        "",
+        "## Plots",
+        "",
+    ]
+    for title, f in plots:
+        md += [f"### {title}", "", f"![{title}]({f})", ""]
+    md += ["## The masked environment from above (per run, first seed)", ""]
+    env = {}
+    for r in ok:
+        env.setdefault((r.scene, r.column), r)
+    for (scene, column), r in env.items():
+        p = r.path / "plots" / "environment.png"
+        if p.is_file():  # copied, so that the report folder stands alone (run directories hold maps and frames)
+            copy = Path(ENVIRONMENT_DIR) / f"{_safe(r.path.name)}.png"
+            (out / ENVIRONMENT_DIR).mkdir(exist_ok=True)
+            _write_bytes(out / copy, p.read_bytes())
+            md.append(f"- [{scene}, {column}, seed {r.seed}]({copy.as_posix()})")
+        else:
+            md.append(f"- {scene}, {column}: no plot (plots = false)")
+    md += ["", "## Runs left out", ""]
+    if bad:
+        for r in bad:
+            md.append(f"- `{os.path.relpath(r.path, out)}`: {r.status}" + (f": {r.error}" if r.error else ""))
+    else:
+        md.append("None.")
+    md += ["", "Every run with its status: [runs.csv](runs.csv)."]
+    report = out / "report.md"
+    _write_text(report, "\n".join(md) + "\n")
+    return report
