@@ -1,7 +1,9 @@
 """Test-wide settings: float64 available (references run in float64), offscreen EGL for pyrender,
-and the ``own_checks`` and ``user_precision`` markers (see ``pyproject.toml``)."""
+the ``own_checks`` and ``user_precision`` markers (see ``pyproject.toml``), and how the files are
+shared out among pytest-xdist's workers (``bash dev.sh test`` runs ``--dist loadfile``)."""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -39,3 +41,44 @@ def _user_precision(request):
     take JAX's default float, float32, as in ``raem run``; with x64 on they would be float64 maps.
     """
     yield from _under_marker(request, "user_precision", "jax_enable_x64", False, jax.config)
+
+
+# ------------------------------------------------------------------------------ scheduling
+#: Files that run the quick protocol's experiment in this process: one xdist scope, so that they
+#: run on one worker and share its compiled functions (compiling is most of their time).
+SHARED_COMPILES = ("test_experiment.py", "test_sweep.py", "test_cli.py")
+#: Scopes that start first, the slowest first (their times: docs/benchmarks.md, "The test suite's
+#: time"), so that no worker is left with a long file at the end. The rest keep their file order;
+#: an outdated list costs time, never a result.
+SLOWEST_FIRST = ("quick protocol", "test_render.py", "test_fisher.py", "test_mapping.py", "test_notebooks.py",
+                 "test_risk.py", "test_readme.py", "test_policies.py")
+
+
+def _scope(nodeid: str) -> str:
+    """The scheduling unit of a test: its file, or ``"quick protocol"`` for the files that share compiles."""
+    file = nodeid.split("::", 1)[0]
+    return "quick protocol" if Path(file).name in SHARED_COMPILES else file
+
+
+def _rank(scope: str) -> int:
+    name = scope if scope == "quick protocol" else Path(scope).name
+    return SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST)
+
+
+def pytest_collection_modifyitems(items):
+    """Slowest scopes first, each scope's tests together and in their file order (a stable sort)."""
+    items.sort(key=lambda item: _rank(_scope(item.nodeid)))
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """Under ``--dist loadfile``: whole scopes per worker (:func:`_scope`) in collection order."""
+    if config.getoption("dist", None) != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class ScopeScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return _scope(nodeid)
+
+    config.option.loadscopereorder = False  # keep the order above, not xdist's by test count
+    return ScopeScheduling(config, log)

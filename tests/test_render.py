@@ -60,6 +60,16 @@ def rotated_camera(width, height, seed):
     return look_at(eye, target, up=(0.3, -1.0, 0.1), width=width, height=height, fov_deg=70.0)
 
 
+#: The slot count of the small scenes of the edge-case tests: one shape (with a 32 x 32 camera), so
+#: that they share one compiled render instead of compiling one per scene size.
+SMALL = 64
+
+
+def small(g: Gaussians) -> Gaussians:
+    """``g`` padded with inactive slots to :data:`SMALL` (the edge-case tests' one shape)."""
+    return g.with_capacity(SMALL)
+
+
 CAMERAS = {
     "identity": lambda w, h: Camera(0.8 * w, 0.8 * w, w / 2, h / 2, w, h, np.eye(4)),
     "rotated": lambda w, h: rotated_camera(w, h, 3),
@@ -113,20 +123,10 @@ def test_default_is_complete_on_dense_far_surface():
     np.testing.assert_allclose(out.depth, ref[..., 3], atol=1e-5)
 
 
-@pytest.mark.parametrize("cap", [1, 4, 16])
-def test_overflow_counts_truncated_tiles(cap):
-    rng = np.random.default_rng(cap)
-    g = random_scene(rng, 150, sigma=(0.03, 0.1))
-    cam = CAMERAS["identity"](64, 64)
-    counts = true_tile_counts(g, cam)
-    out = render(g, cam, tile_capacity=cap)
-    assert int(out.overflow) == int(np.sum(counts > cap))
-    assert int(render(g, cam).overflow) == 0
-
-
-@pytest.mark.parametrize("cap,cam_kind", [(3, "identity"), (12, "rotated"), (40, "identity")])
+@pytest.mark.parametrize("cap,cam_kind", [(1, "identity"), (12, "rotated"), (40, "identity")])
 def test_capped_render_equals_truncated_dense_reference(cap, cam_kind):
-    """A capped render composites, in every 16 x 16 tile, the tile's first ``cap`` Gaussians by depth."""
+    """A capped render composites, in every 16 x 16 tile, the tile's first ``cap`` Gaussians by depth,
+    and ``overflow`` counts the tiles whose list was longer (by brute force)."""
     rng = np.random.default_rng(cap)
     g = random_scene(rng, 200, sigma=(0.03, 0.12))
     cam = CAMERAS[cam_kind](72, 56)
@@ -192,12 +192,12 @@ def test_depth_order_is_a_stable_argsort(n):
 # ------------------------------------------------------------------------------ edge cases
 def test_empty_and_inactive_scenes_render_zeros():
     cam = CAMERAS["identity"](32, 32)
-    empty = Gaussians.empty(16, dtype=jnp.float64)
+    empty = Gaussians.empty(SMALL, dtype=jnp.float64)
     out = render(empty, cam)
     for x in (out.rgb, out.depth, out.silhouette):
         assert float(jnp.abs(x).max()) == 0.0
     g = random_scene(np.random.default_rng(0), 20)
-    g = g.prune(jnp.zeros(20, bool))
+    g = small(g.prune(jnp.zeros(20, bool)))
     assert float(jnp.abs(render(g, cam).rgb).max()) == 0.0
 
 
@@ -205,14 +205,14 @@ def test_behind_and_offscreen_contribute_nothing():
     rng = np.random.default_rng(1)
     g = random_scene(rng, 30)
     cam = CAMERAS["identity"](32, 32)
-    base = render(g, cam)
+    base = render(small(g), cam)
     extra = Gaussians(
         jnp.array([[0.0, 0.0, -2.0], [0.0, 0.0, 0.005], [50.0, 0.0, 2.0], [0.0, -60.0, 3.0]]),
         jnp.log(jnp.array([0.3, 0.3, 0.1, 0.1])),
         jnp.full(4, 3.0),
         jnp.ones((4, 3)),
     )
-    both = g.append(extra, min_capacity=1)
+    both = small(g.append(extra, min_capacity=1))
     out = render(both, cam)
     np.testing.assert_allclose(out.rgb, base.rgb, atol=1e-12)
     np.testing.assert_allclose(out.depth, base.depth, atol=1e-12)
@@ -222,8 +222,8 @@ def test_inactive_slots_are_ignored():
     rng = np.random.default_rng(4)
     g = random_scene(rng, 40)
     keep = jnp.arange(40) % 3 != 0
-    pruned = g.prune(keep)
-    sub = Gaussians(g.means[keep], g.log_scales[keep], g.logit_opacities[keep], g.rgb[keep])
+    pruned = small(g.prune(keep))
+    sub = small(Gaussians(g.means[keep], g.log_scales[keep], g.logit_opacities[keep], g.rgb[keep]))
     cam = CAMERAS["rotated"](32, 32)
     np.testing.assert_allclose(render(pruned, cam).rgb, render(sub, cam).rgb, atol=1e-12)
 
@@ -231,7 +231,7 @@ def test_inactive_slots_are_ignored():
 @pytest.mark.parametrize("tile_capacity", [None, 5])
 def test_vmap_over_cameras_equals_loop(tile_capacity):
     rng = np.random.default_rng(3)
-    g = random_scene(rng, 60)
+    g = small(random_scene(rng, 60))
     cams = [rotated_camera(32, 32, s) for s in range(3)]
     stacked = stack_cameras(cams)
     cap = pair_capacity(g, stacked)
@@ -259,7 +259,7 @@ def test_sort_keys_equals_numpy_under_jit_and_vmap(n):
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_dtype_is_kept_and_output_is_a_pytree(dtype):
-    g = random_scene(np.random.default_rng(0), 20, dtype=dtype)
+    g = small(random_scene(np.random.default_rng(0), 20, dtype=dtype))
     cam = CAMERAS["identity"](32, 32)
     out = jax.jit(lambda g: render(g, cam, pair_capacity=4096))(g)
     assert isinstance(out, RenderOutput)
@@ -271,9 +271,9 @@ def test_dtype_is_kept_and_output_is_a_pytree(dtype):
 
 def test_render_features_composites_extra_channels():
     rng = np.random.default_rng(7)
-    g = random_scene(rng, 50)
+    g = small(random_scene(rng, 50))
     cam = CAMERAS["identity"](32, 32)
-    out, extra = render_features(g, cam, jnp.concatenate([g.rgb[:, :1], jnp.ones((50, 1))], 1))
+    out, extra = render_features(g, cam, jnp.concatenate([g.rgb[:, :1], jnp.ones((SMALL, 1))], 1))
     np.testing.assert_allclose(extra[..., 0], out.rgb[..., 0], atol=1e-12)
     np.testing.assert_allclose(extra[..., 1], out.silhouette, atol=1e-12)
 
@@ -297,7 +297,7 @@ def _loss(out: RenderOutput, wr, wd, ws):
 def test_vjp_matches_autodiff_of_dense_reference():
     """Custom VJP (reverse traversal) against autodiff through the dense reference."""
     rng = np.random.default_rng(11)
-    g = random_scene(rng, 40, sigma=(0.05, 0.3))
+    g = small(random_scene(rng, 40, sigma=(0.05, 0.3)))
     cam = CAMERAS["rotated"](32, 32)
     wr = jnp.asarray(rng.normal(size=(32, 32, 3)))
     wd = jnp.asarray(rng.normal(size=(32, 32)))
@@ -354,8 +354,9 @@ def test_gradient_matches_finite_differences(output):
 
 
 def test_gradient_ignores_inactive_and_keeps_mask():
-    g = random_scene(np.random.default_rng(9), 30).prune(jnp.arange(30) >= 5)
-    cam = CAMERAS["identity"](32, 32)
-    grad = jax.grad(lambda g: jnp.sum(render(g, cam).rgb))(g)
+    g = small(random_scene(np.random.default_rng(9), 30).prune(jnp.arange(30) >= 5))
+    cam = CAMERAS["rotated"](32, 32)
+    grad = jax.grad(lambda g: _loss(render(g, cam), 1.0, 1.0, 1.0))(g)
+    assert float(jnp.abs(grad.means[5:30]).max()) > 0.0
     assert float(jnp.abs(grad.means[:5]).max()) == 0.0
     assert float(jnp.abs(grad.active).max()) == 0.0
