@@ -149,6 +149,36 @@ def test_table2_columns_and_empty_masks(results):
     assert r02["w2_mean"]["mean"] == pytest.approx(np.mean(W2["beta"]["raem_fisherrf"]))
 
 
+def test_table2_pairs_each_column_with_the_paper_radius(tmp_path):
+    """Δ = column − RaEM b1 = 0.2 over the scenes and seeds both ran; p from the t statistic (2 df, closed form)."""
+    root = tmp_path / "t2"
+    raem = {("alpha", 0): 0.20, ("alpha", 1): 0.24, ("beta", 0): 0.11, ("beta", 1): 0.30}
+    r3 = {("alpha", 0): 0.40, ("alpha", 1): 0.44, ("beta", 0): 0.15}  # beta seed 1 did not run: 3 pairs
+    for (scene, seed), v in raem.items():
+        _run(root, scene, "raem_fisherrf", seed, v)
+    for (scene, seed), v in r3.items():
+        _run(root, scene, "uniform_radius", seed, v, radius=3.0)
+    _run(root, "alpha", "uniform_radius", 2, 0.50, radius=2.0)  # no RaEM run of seed 2: no pair
+    rows = {(r["column"], r["scene"]): r for r in table2(collect_runs([root]))}
+    d = np.array([0.20, 0.20, 0.04])
+    m, h = _mean_ci(d)
+    t = m / (d.std(ddof=1) / math.sqrt(3))
+    p = rows[("uniform_radius r=3", "overall")]["paired"]
+    assert (p["n"], p["wins"]) == (3, 3)
+    assert p["diff"] == pytest.approx(m) and p["diff_ci"] == pytest.approx(h)
+    assert p["p"] == pytest.approx(1.0 - abs(t) / math.sqrt(t * t + 2.0))
+    assert p["reduction_pct"] == pytest.approx(100.0 * m / np.mean([0.40, 0.44, 0.15]))
+    assert rows[("uniform_radius r=3", "beta")]["paired"]["n"] == 1
+    assert rows[("raem_fisherrf b1=0.2", "overall")]["paired"] is None  # the reference itself
+    assert rows[("uniform_radius r=2", "overall")]["paired"] is None
+    write_report([root])
+    md = (root / "report" / "table2.md").read_text()
+    assert f"| {m:+.4f} ± {h:.4f} | {p['p']:.3g} | 3 / 3 |" in md
+    row = next(r for r in csv.DictReader((root / "report" / "table2.csv").open())
+               if r["column"] == "uniform_radius r=3" and r["scene"] == "overall")
+    assert row["pairs_n"] == "3" and float(row["diff_mean"]) == pytest.approx(m)
+
+
 def test_write_report_files(results, tmp_path):
     # the plot of the masked environment is linked from the run directory, when the run drew it
     env = results / "scene=alpha,policy=fisherrf,b=0.2,r=1.0,seed=0" / "plots" / "environment.png"

@@ -21,7 +21,9 @@ scenes (``overall``: every scene and seed):
   (``scipy.stats.ttest_rel``), the count of pairs with ``r_i < b_i`` and the relative reduction
   ``100 mean(d) / mean(b)`` % over the pairs.
 - Table II: per column the mean W2 with its interval and how often the mask was empty: the
-  stage-2 steps whose mask held no Gaussian (``mask_empty_steps``) over all stage-2 steps.
+  stage-2 steps whose mask held no Gaussian (``mask_empty_steps``) over all stage-2 steps; and the
+  same paired comparison of every column (as ``b``) against RaEM at the paper's beta1 = 0.2 (as
+  ``r``), whose runs share stage 1 with it.
 
 A column with no runs is shown as absent (``–`` in Markdown, an empty CSV cell), never as 0;
 runs that failed, did not finish or have a non-finite W2 are listed and left out of the tables.

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 import tomllib
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import numpy as np
 
 __all__ = [
     "ABSENT", "FLOOR", "METRICS", "PAIRS", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
-    "paired_comparison", "raem_column", "scenes_of", "table1", "table2", "table2_columns", "usable_runs",
+    "paired_comparison", "raem_column", "scenes_of", "table1", "table2", "table2_columns", "TABLE2_REFERENCE", "usable_runs",
 ]
 
 #: Table I: (baseline policy, RaEM policy) pairs, and the floor.
@@ -26,6 +27,8 @@ TABLE2 = (
     *(f"raem_fisherrf b1={b:g}" for b in (0.2, 0.5, 1, 2, 3)),
     "expected_distance",
 )
+#: Table II's paired reference: RaEM-FisherRF with the paper's beta1 (and beta2 = 1).
+TABLE2_REFERENCE = f"raem_fisherrf b1={PAPER_BETA1:g}"
 METRICS = ("w2_mean", "w2_joint")
 ABSENT = "–"
 
@@ -158,7 +161,8 @@ def paired_comparison(base, raem) -> dict:
     d = mean_ci(b - r)
     p = None
     if len(b) > 1:
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # scipy's note on (nearly) equal differences
             pv = float(stats.ttest_rel(b, r).pvalue)
         p = pv if math.isfinite(pv) else None
     red = 100.0 * d["mean"] / float(b.mean()) if len(b) and b.mean() != 0 else None
@@ -243,16 +247,24 @@ def table2_columns(runs) -> list[str]:
 def table2(runs: Sequence[ReportRun]) -> list[dict]:
     """Table II's rows: per column (:data:`TABLE2`, then any other radius or beta1 that ran) and scene (then ``overall``).
 
+    Every column is also compared, paired by scene and seed, with RaEM at the paper's beta1
+    (:data:`TABLE2_REFERENCE`): the runs of one scene and seed share their stage 1, so the pairs
+    differ only in the stage-2 radius.
+
     Returns:
         Dicts with ``column``, ``scene``, ``w2_mean`` and ``w2_joint`` (:func:`mean_ci`),
-        ``empty_steps`` and ``stage2_steps`` (summed over the runs; None without runs) and
-        ``runs_with_empty`` (runs with at least one empty mask).
+        ``empty_steps`` and ``stage2_steps`` (summed over the runs; None without runs),
+        ``runs_with_empty`` (runs with at least one empty mask) and ``paired``
+        (:func:`paired_comparison` of the column's W2 mean as the baseline against the reference
+        column's; None for the reference itself or without pairs).
     """
     ok, _ = usable_runs(runs)
     rows = []
     for column in table2_columns(ok):
         for scene in [*scenes_of(ok), None]:
             sel = [r for r in ok if r.column == column and (scene is None or r.scene == scene)]
+            b, r = _values(ok, scene, column, "w2_mean"), _values(ok, scene, TABLE2_REFERENCE, "w2_mean")
+            keys = [k for k in b if k in r] if column != TABLE2_REFERENCE else []
             rows.append({
                 "column": column,
                 "scene": scene or "overall",
@@ -260,5 +272,6 @@ def table2(runs: Sequence[ReportRun]) -> list[dict]:
                 "empty_steps": sum(len(r.metrics.get("mask_empty_steps", [])) for r in sel) if sel else None,
                 "stage2_steps": sum(len(r.metrics.get("mask_sizes_stage2", [])) for r in sel) if sel else None,
                 "runs_with_empty": sum(bool(r.metrics.get("mask_empty_steps")) for r in sel) if sel else None,
+                "paired": paired_comparison([b[k] for k in keys], [r[k] for k in keys]) if keys else None,
             })
     return rows

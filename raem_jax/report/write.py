@@ -17,6 +17,7 @@ from .tables import (
     FLOOR,
     METRICS,
     PAIRS,
+    TABLE2_REFERENCE,
     as_float,
     collect_runs,
     raem_column,
@@ -65,7 +66,8 @@ def _write_text(path: Path, text: str) -> None:
 
 TABLE1_CSV = ("metric", "scene", "baseline", "raem", "baseline_n", "baseline_mean", "baseline_ci", "raem_n", "raem_mean", "raem_ci",
               "pairs", "diff_mean", "diff_ci", "p_value", "raem_wins", "reduction_pct", "random_n", "random_mean", "random_ci")
-TABLE2_CSV = ("column", "scene", "n", "w2_mean", "w2_mean_ci", "w2_joint", "w2_joint_ci", "empty_steps", "stage2_steps", "runs_with_empty")
+TABLE2_CSV = ("column", "scene", "n", "w2_mean", "w2_mean_ci", "w2_joint", "w2_joint_ci", "empty_steps", "stage2_steps", "runs_with_empty",
+              "pairs_n", "diff_mean", "diff_ci", "p_value", "raem_wins", "reduction_pct")
 
 
 def _table1_csv(rows) -> str:
@@ -81,9 +83,20 @@ def _table1_csv(rows) -> str:
 def _table2_csv(rows) -> str:
     out = []
     for r in rows:
-        m, j = r["w2_mean"], r["w2_joint"]
-        out.append([r["column"], r["scene"], m["n"], m["mean"], m["ci"], j["mean"], j["ci"], r["empty_steps"], r["stage2_steps"], r["runs_with_empty"]])
+        m, j, p = r["w2_mean"], r["w2_joint"], r["paired"] or {}
+        out.append([r["column"], r["scene"], m["n"], m["mean"], m["ci"], j["mean"], j["ci"], r["empty_steps"], r["stage2_steps"], r["runs_with_empty"],
+                    p.get("n", 0), p.get("diff"), p.get("diff_ci"), p.get("p"), p.get("wins"), p.get("reduction_pct")])
     return _csv(TABLE2_CSV, out)
+
+
+def _paired_cells(p) -> tuple[str, str, str, str]:
+    """Markdown cells of a :func:`paired_comparison`: reduction, Δ with its interval, p, wins."""
+    if not p:
+        return ABSENT, ABSENT, ABSENT, ABSENT
+    ci = f" ± {p['diff_ci']:.4f}" if p["diff_ci"] is not None else ""
+    red = ABSENT if p["reduction_pct"] is None else f"{p['reduction_pct']:+.1f} %"
+    pv = ABSENT if p["p"] is None else f"{p['p']:.3g}"
+    return red, f"{p['diff']:+.4f}{ci}", pv, f"{p['wins']} / {p['n']}"
 
 
 def _table1_md(rows, metric) -> str:
@@ -94,23 +107,16 @@ def _table1_md(rows, metric) -> str:
     for r in rows:
         if r["metric"] != metric:
             continue
-        p = r["paired"]
-        if p:
-            ci = f" ± {p['diff_ci']:.4f}" if p["diff_ci"] is not None else ""
-            diff = f"{p['diff']:+.4f}{ci}"
-            red = ABSENT if p["reduction_pct"] is None else f"{p['reduction_pct']:+.1f} %"
-            pv = ABSENT if p["p"] is None else f"{p['p']:.3g}"
-            wins = f"{p['wins']} / {p['n']}"
-        else:
-            diff = red = pv = wins = ABSENT
+        red, diff, pv, wins = _paired_cells(r["paired"])
         lines.append(f"| {r['scene']} | {r['baseline']}: {_cell(r['baseline_stats'])} | {r['raem']}: {_cell(r['raem_stats'])} "
                      f"| {red} | {diff} | {pv} | {wins} | {_cell(r['random_stats'])} |")
     return "\n".join(lines)
 
 
 def _table2_md(rows, scenes) -> str:
-    head = "| column | W2 mean, all scenes | empty mask (stage-2 steps) | " + " | ".join(f"{s}" for s in scenes) + " |"
-    lines = [head, "|---" * (3 + len(scenes)) + "|"]
+    head = ("| column | W2 mean, all scenes | empty mask (stage-2 steps) | " + " | ".join(f"{s}" for s in scenes)
+            + f" | paired Δ (column − {TABLE2_REFERENCE}) [95 % CI] | p | RaEM lower |")
+    lines = [head, "|---" * (6 + len(scenes)) + "|"]
     by = {(r["column"], r["scene"]): r for r in rows}
     for column in dict.fromkeys(r["column"] for r in rows):
         o = by[(column, "overall")]
@@ -119,7 +125,8 @@ def _table2_md(rows, scenes) -> str:
         else:
             empty = ABSENT
         cells = " | ".join(_cell(by[(column, s)]["w2_mean"]) for s in scenes)
-        lines.append(f"| {column} | {_cell(o['w2_mean'])} | {empty} | {cells} |")
+        _, diff, pv, wins = _paired_cells(o["paired"])
+        lines.append(f"| {column} | {_cell(o['w2_mean'])} | {empty} | {cells} | {diff} | {pv} | {wins} |")
     return "\n".join(lines)
 
 
@@ -211,7 +218,9 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         "",
         "## Table II: radius rules (RaEM-FisherRF stage 2)",
         "",
-        "W2 mean per column; empty mask: stage-2 steps whose mask held no Gaussian (the policy fell back to the unmasked score).",
+        "W2 mean per column; empty mask: stage-2 steps whose mask held no Gaussian (the policy fell back to the unmasked score). "
+        f"Paired: each column against {TABLE2_REFERENCE} (the paper's radius) on the same scene and seed (one shared stage 1), "
+        "Δ = column − RaEM (positive: RaEM lower), every scene pooled.",
         "",
         t2_md,
         "",
