@@ -47,22 +47,23 @@ def _user_precision(request):
 #: Files that run the quick protocol's experiment in this process: one xdist scope, so that they
 #: run on one worker and share its compiled functions (compiling is most of their time).
 SHARED_COMPILES = ("test_experiment.py", "test_sweep.py", "test_cli.py")
+#: The name of their one scope.
+QUICK_SCOPE = "quick protocol"
 #: Scopes that start first, the slowest first (their times: docs/benchmarks.md, "The test suite's
 #: time"), so that no worker is left with a long file at the end. The rest keep their file order;
 #: an outdated list costs time, never a result.
-SLOWEST_FIRST = ("quick protocol", "test_render.py", "test_fisher.py", "test_mapping.py", "test_notebooks.py",
+SLOWEST_FIRST = (QUICK_SCOPE, "test_render.py", "test_fisher.py", "test_mapping.py", "test_notebooks.py",
                  "test_risk.py", "test_readme.py", "test_policies.py")
 
 
 def _scope(nodeid: str) -> str:
-    """The scheduling unit of a test: its file, or ``"quick protocol"`` for the files that share compiles."""
-    file = nodeid.split("::", 1)[0]
-    return "quick protocol" if Path(file).name in SHARED_COMPILES else file
+    """The scheduling unit of a test: its file's name, or :data:`QUICK_SCOPE` for the files that share compiles."""
+    name = Path(nodeid.split("::", 1)[0]).name
+    return QUICK_SCOPE if name in SHARED_COMPILES else name
 
 
 def _rank(scope: str) -> int:
-    name = scope if scope == "quick protocol" else Path(scope).name
-    return SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST)
+    return SLOWEST_FIRST.index(scope) if scope in SLOWEST_FIRST else len(SLOWEST_FIRST)
 
 
 def pytest_collection_modifyitems(items):

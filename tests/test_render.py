@@ -123,10 +123,11 @@ def test_default_is_complete_on_dense_far_surface():
     np.testing.assert_allclose(out.depth, ref[..., 3], atol=1e-5)
 
 
-@pytest.mark.parametrize("cap,cam_kind", [(1, "identity"), (12, "rotated"), (40, "identity")])
+@pytest.mark.parametrize("cap,cam_kind", [(1, "identity"), (3, "identity"), (12, "rotated"), (40, "identity")])
 def test_capped_render_equals_truncated_dense_reference(cap, cam_kind):
     """A capped render composites, in every 16 x 16 tile, the tile's first ``cap`` Gaussians by depth,
-    and ``overflow`` counts the tiles whose list was longer (by brute force)."""
+    ``overflow`` counts the tiles whose list was longer (by brute force), and the complete render of
+    the same scene truncates none."""
     rng = np.random.default_rng(cap)
     g = random_scene(rng, 200, sigma=(0.03, 0.12))
     cam = CAMERAS[cam_kind](72, 56)
@@ -142,6 +143,7 @@ def test_capped_render_equals_truncated_dense_reference(cap, cam_kind):
             ref[16 * j : 16 * (j + 1), 16 * i : 16 * (i + 1)] = dense_numpy(g, cam, sub)[16 * j : 16 * (j + 1), 16 * i : 16 * (i + 1)]
     out = render(g, cam, tile_capacity=cap)
     assert int(out.overflow) == int(np.sum(members.sum(-1) > cap)) > 0
+    assert int(render(g, cam).overflow) == 0
     np.testing.assert_allclose(out.rgb, ref[..., :3], atol=1e-5)
     np.testing.assert_allclose(out.depth, ref[..., 3], atol=1e-5)
     np.testing.assert_allclose(out.silhouette, ref[..., 4], atol=1e-5)
