@@ -7,41 +7,64 @@ timings that justify them are in ``docs/benchmarks.md``.
 =========================  ==================================  ===========================
 fast path                  what it does                        plain version
 =========================  ==================================  ===========================
-:func:`sort_keys`          NumPy sort via a host callback      ``jnp.sort`` (non-CPU)
-                           on the CPU backend
+:func:`sort_keys`          NumPy sort in a host callback       ``jnp.sort`` (non-CPU)
+                           on the CPU backend (its own
+                           primitive, :data:`host_sort_p`)
 :func:`spatial_argsort`    NumPy argsort when eager on CPU     ``jnp.argsort``
 :func:`run_chunks`         host threads, ``workers`` at once   one call after the other
-                           (at most cores - 1 on the CPU)
 :func:`rounding_zero`      a runtime 0 that pins rounding      the constant 0
 =========================  ==================================  ===========================
 
-The Fisher diagonal's two strips per view (``raem_jax.fisher.batching.strips``) is the one fast
+The Fisher diagonal's two strips per view (``raem_jax.fisher.views.strips``) is the one fast
 path that needs a camera, so it lives there, beside its plain whole-view version.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import os
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import Primitive
+from jax.interpreters import batching, mlir
 
 from ._checks import is_traced
 
-__all__ = ["cpu_thread_limit", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
+__all__ = ["host_sort_p", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
 
 
 # ---------------------------------------------------------------------------------- sorting
-def _host_sort(keys):
-    return jax.pure_callback(
-        lambda a: np.sort(np.asarray(a), axis=-1),
-        jax.ShapeDtypeStruct(keys.shape, keys.dtype),
-        keys,
-        vmap_method="broadcast_all",
+def _numpy_sort(keys: np.ndarray) -> tuple[np.ndarray]:
+    return (np.sort(keys, axis=-1),)
+
+
+def _host_sort_lowering(ctx, keys):
+    # XLA hands the callback its operand as a NumPy array and takes NumPy results: nothing in the
+    # callback calls into JAX. ``jax.pure_callback`` device_puts its arguments first, a transfer
+    # that needs a free thread of XLA's CPU pool; with the pool's threads holding computations that
+    # wait for the one callback running at a time, none is free: two chunks in flight on 2 cores
+    # deadlocked (docs/fisher.md)
+    out, _, _ = mlir.emit_python_callback(
+        ctx, _numpy_sort, None, [keys], ctx.avals_in, ctx.avals_out, has_side_effect=False, returns_token=False
     )
+    return out
+
+
+def _host_sort_batch(args, dims):
+    (keys,), (dim,) = args, dims
+    return host_sort_p.bind(jnp.moveaxis(keys, dim, 0)), 0  # the sorted (last) axis stays last
+
+
+#: Ascending sort along the last axis of an unsigned-integer array, by NumPy on the host (CPU
+#: lowering) or by ``jnp.sort`` (every other backend). Integer keys: no derivative.
+host_sort_p = Primitive("raem_host_sort")
+host_sort_p.def_abstract_eval(lambda keys: keys)
+host_sort_p.def_impl(lambda keys: jax.jit(host_sort_p.bind)(keys))
+mlir.register_lowering(host_sort_p, _host_sort_lowering, platform="cpu", cacheable=False)
+mlir.register_lowering(host_sort_p, mlir.lower_fun(lambda keys: jnp.sort(keys, axis=-1), multiple_results=False))
+batching.primitive_batchers[host_sort_p] = _host_sort_batch
 
 
 def sort_keys_plain(keys):
@@ -56,7 +79,7 @@ def sort_keys(keys):
     sort, ``docs/benchmarks.md``); on every other backend :func:`sort_keys_plain`. Equal keys are
     identical, so both give the same result.
     """
-    return jax.lax.platform_dependent(keys, cpu=_host_sort, default=sort_keys_plain)
+    return jax.lax.platform_dependent(keys, cpu=host_sort_p.bind, default=sort_keys_plain)
 
 
 def spatial_argsort_plain(codes):
@@ -75,29 +98,15 @@ def spatial_argsort(codes):
 
 
 # ---------------------------------------------------------------------------------- concurrency
-def cpu_thread_limit() -> int:
-    """Computations the CPU backend may run at once from host threads: one fewer than its cores.
-
-    XLA's CPU client runs a computation's host callbacks (the renderer's :func:`sort_keys`) on its
-    thread pool, one thread per core, and a callback waits for the transfer of its arguments, which
-    needs a free pool thread. With as many computations in flight as the pool has threads, every
-    thread can be waiting in a callback: a deadlock (seen on 2 cores while scoring 250 candidates
-    at 256 x 256). One thread kept free rules it out.
-    """
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores - 1)
-
-
 def run_chunks(call: Callable[[int], object], n: int, workers: int, *, traced: bool = False) -> list:
     """``[call(0), ..., call(n - 1)]``, from ``workers`` host threads at once when that can help.
 
     One traversal keeps the CPU backend's cores only partly busy, and chunks in flight from two
-    threads fill the gaps. On the CPU backend at most :func:`cpu_thread_limit` threads are used
-    (so none on 2 cores). The plain version (one thread, or traced arguments: tracing is per
-    thread) calls one after the other. Results do not depend on ``workers``.
+    threads fill the gaps. The plain version (one thread, or traced arguments: tracing is per
+    thread) calls one after the other. Results do not depend on ``workers``. XLA's CPU client runs
+    the computations' host callbacks one at a time on its pool threads; :func:`sort_keys`'s
+    callback needs nothing from that pool, so any number of computations may be in flight.
     """
-    if jax.default_backend() == "cpu":
-        workers = min(workers, cpu_thread_limit())
     if traced or workers == 1 or n <= 1:
         return [call(k) for k in range(n)]
     # JAX compiles a function once even when threads call it together for the first time

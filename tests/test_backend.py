@@ -28,24 +28,44 @@ def test_run_chunks_equals_one_after_the_other(workers):
         np.testing.assert_array_equal(x, call(k))
 
 
-@pytest.mark.parametrize("cores", [1, 2, 3])
-def test_run_chunks_keeps_a_cpu_pool_thread_free(cores, monkeypatch):
-    """On the CPU backend at most cores - 1 computations run at once (host callbacks could deadlock the pool)."""
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the host sort is the CPU lowering")
+def test_host_sort_callback_sorts_numpy_buffers(monkeypatch):
+    """The CPU callback gets XLA's buffers as NumPy arrays and calls nothing in JAX (no device_put)."""
+    seen = []
+
+    def spy(keys):
+        seen.append(type(keys))
+        return (np.sort(keys, axis=-1),)
+
+    monkeypatch.setattr(_backend, "_numpy_sort", spy)
+    keys = np.random.default_rng(4).integers(0, 2**32 - 1, (3, 1237), dtype=np.uint32)  # a shape lowered only here
+    lowered = jax.jit(_backend.sort_keys).lower(keys)
+    assert "python_cpu_callback" in lowered.as_text()
+    np.testing.assert_array_equal(lowered.compile()(keys), np.sort(keys, axis=-1))
+    assert seen == [np.ndarray]
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_host_sort_batches_along_any_axis(axis):
+    keys = np.random.default_rng(5).integers(0, 2**32 - 1, (4, 5, 6), dtype=np.uint32)
+    got = jax.jit(jax.vmap(_backend.sort_keys, axis, axis))(keys)
+    np.testing.assert_array_equal(got, np.sort(keys, axis=1 if axis == 2 else 2))  # each example's last axis
+
+
+@pytest.mark.parametrize("workers", [2, 4])
+def test_chunks_with_host_sorts_in_flight_finish(workers):
+    """More computations in flight than the CPU pool has threads, each with host sorts: all finish, in order."""
     import threading
 
-    monkeypatch.setattr(_backend.os, "sched_getaffinity", lambda pid: set(range(cores)), raising=False)
-    assert _backend.cpu_thread_limit() == max(1, cores - 1)
-    threads = set()
-
-    def call(k):
-        threads.add(threading.get_ident())
-        return jnp.arange(3.0) + k
-
-    got = _backend.run_chunks(call, 6, workers=4)
-    assert [float(x[0]) for x in got] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
-    if jax.default_backend() == "cpu" and cores <= 2:
-        assert threads == {threading.get_ident()}  # one after the other, in the calling thread
-    assert len(threads) <= max(1, cores - 1)
+    sort_rows = jax.jit(lambda k: jax.lax.map(_backend.sort_keys, k) + jnp.uint32(1))
+    keys = [np.random.default_rng(k).integers(0, 2**31, (3, 50_000), dtype=np.uint32) for k in range(6)]
+    done = {}
+    thread = threading.Thread(target=lambda: done.setdefault("got", _backend.run_chunks(lambda k: sort_rows(keys[k]), 6, workers)))
+    thread.start()
+    thread.join(timeout=300)
+    assert "got" in done, "chunks in flight did not finish (a host callback waiting on XLA's pool?)"
+    for got, k in zip(done["got"], keys):
+        np.testing.assert_array_equal(got, np.sort(k, axis=-1) + 1)
 
 
 def test_rounding_pins_agree_with_the_plain_zero():

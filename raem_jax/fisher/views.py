@@ -4,7 +4,7 @@
 repeating its last view, whose results the caller drops) so that every compiled call has the same
 shapes: one compilation per chunk size and pair capacity, whatever the number of views. Chunks run
 :data:`CONCURRENT_CHUNKS` at a time from host threads (:func:`raem_jax._backend.run_chunks`, a
-CPU speed path, at most cores - 1 at once on the CPU backend; ``workers=1`` is the plain version). :func:`strips` cuts one view into vertical
+CPU speed path; ``workers=1`` is the plain version). :func:`strips` cuts one view into vertical
 strips whose diagonals sum to the view's, the other CPU speed path of the Fisher diagonal (its
 plain version is the whole view). The timings behind both are in ``docs/benchmarks.md``.
 """
