@@ -7,7 +7,8 @@ For every scene and image size it captures ``max(views)`` ground-truth RGB-D vie
 experiment does (candidate poses around the path, in free space: ``sample_candidate_cameras``),
 fits them one by one with :class:`raem_jax.mapping.Mapper`, and after 6 and 11 views (``--views``)
 prints: training-view PSNR and depth L1 on valid pixels, held-out-view PSNR and depth L1 on
-covered pixels (rendered silhouette > 0.5), the Gaussian count, the mean closest-distance W2 along
+covered pixels (rendered silhouette > 0.5; of the rendered depth and of the expected depth D / S),
+the Gaussian count, the mean closest-distance W2 along
 the path (SPEC 9) of the fitted map and of the unfitted one (the same densification, 0
 iterations), the wall time so far (compilation included) and peak RSS. Then, on the final map, one
 mapping iteration with a full window (4 views) against 4 forward renders of the same map, best of
@@ -46,9 +47,14 @@ def psnr(a, b) -> float:
     return float(-10.0 * np.log10(np.mean((np.asarray(a, np.float64) - b) ** 2)))
 
 
-def quality(g, frames: list[Frame], covered_only: bool) -> tuple[float, float]:
-    """Mean PSNR (dB) and depth L1 (cm) over the frames; on covered pixels when ``covered_only``."""
-    ps, ls = [], []
+def quality(g, frames: list[Frame], covered_only: bool) -> tuple[float, float, float]:
+    """Mean PSNR (dB), depth L1 (cm) and expected-depth L1 (cm) over the frames; on covered pixels when ``covered_only``.
+
+    The rendered depth ``D = sum w z`` is what the loss fits (unnormalized, SplaTAM's); the expected
+    depth ``D / S`` (``S`` the silhouette) is the depth of the surface a pixel sees, which differs
+    from ``D`` by ``(1 - S) D / S`` where the map covers a pixel only partly.
+    """
+    ps, ls, es = [], [], []
     for f in frames:
         out = render(g, f.camera)
         rgb, depth, sil = (np.asarray(x, np.float64) for x in (out.rgb, out.depth, out.silhouette))
@@ -60,8 +66,10 @@ def quality(g, frames: list[Frame], covered_only: bool) -> tuple[float, float]:
             valid = valid & covered
         else:
             ps.append(psnr(rgb, target))
+        expected = depth / np.maximum(sil, 1e-12)
         ls.append(100.0 * float(np.mean(np.abs(depth - f.depth)[valid])) if valid.any() else float("nan"))
-    return float(np.nanmean(ps)), float(np.nanmean(ls))
+        es.append(100.0 * float(np.mean(np.abs(expected - f.depth)[valid])) if valid.any() else float("nan"))
+    return float(np.nanmean(ps)), float(np.nanmean(ls)), float(np.nanmean(es))
 
 
 def w2_mean(g, scene, d_hat) -> float:
@@ -118,8 +126,8 @@ def main() -> None:
     config = load_config(MappingConfig, {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     print(f"# bench_mapping: {machine()}")
     print(f"# {config}")
-    print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | held-out D/S L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     ratios = []
     for name in args.scenes.split(","):
         scene = procedural(name)
@@ -137,10 +145,10 @@ def main() -> None:
                 raw.add_frame(frame)
                 if k in checkpoints:
                     g = fitted.gaussians
-                    tp, tl = quality(g, frames[:k], covered_only=False)
-                    hp, hl = quality(g, heldout, covered_only=True)
+                    tp, tl, _ = quality(g, frames[:k], covered_only=False)
+                    hp, hl, he = quality(g, heldout, covered_only=True)
                     n = int(np.asarray(g.active_bool).sum())
-                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {n} | "
+                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {he:.3f} | {n} | "
                           f"{w2_mean(g, scene, d_hat):.4f} | {w2_mean(raw.gaussians, scene, d_hat):.4f} | {fit_s:.1f} | {peak_rss_mb():.0f} |", flush=True)
             if not args.no_ratio:
                 ratios.append((name, size, *iteration_ratio(fitted, args.repeats), int(np.asarray(fitted.gaussians.active_bool).sum())))

@@ -61,7 +61,7 @@ def _host_sort_batch(args, dims):
 #: lowering) or by ``jnp.sort`` (every other backend). Integer keys: no derivative.
 host_sort_p = Primitive("raem_host_sort")
 host_sort_p.def_abstract_eval(lambda keys: keys)
-host_sort_p.def_impl(lambda keys: jax.jit(host_sort_p.bind)(keys))
+host_sort_p.def_impl(jax.jit(lambda keys: host_sort_p.bind(keys)))  # eagerly: compiled once per shape
 mlir.register_lowering(host_sort_p, _host_sort_lowering, platform="cpu", cacheable=False)
 mlir.register_lowering(host_sort_p, mlir.lower_fun(lambda keys: jnp.sort(keys, axis=-1), multiple_results=False))
 batching.primitive_batchers[host_sort_p] = _host_sort_batch

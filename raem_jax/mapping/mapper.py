@@ -162,7 +162,10 @@ class Mapper:
         if not self._frames:
             mask = None
         else:
-            out = render(g, frame.camera)
+            # the bucket's pair table when it holds this view's pairs (one compiled render per
+            # bucket; a complete render does not depend on the table's size), else the view's own
+            cap = max(self._pair_capacity.get(g.capacity, 0), pair_capacity(g, frame.camera))
+            out = render(g, frame.camera, pair_capacity=cap)
             mask = densify_mask(np.asarray(out.silhouette), np.asarray(out.depth), frame.depth,
                                 silhouette_threshold=cfg.silhouette_threshold, depth_error_factor=cfg.depth_error_factor)
         new = unproject(frame.rgb, frame.depth, frame.camera, stride=cfg.stride, mask=mask, dtype=self.dtype)
