@@ -1,6 +1,7 @@
 """Mapping (SPEC 5): initialization, densification, the optimistix fit, the Mapper's state, resume and errors."""
 
 import dataclasses
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -292,6 +293,14 @@ def test_one_compile_per_capacity_bucket(monkeypatch):
         return original(g, window, cap)
 
     monkeypatch.setattr(fitting, "loss_terms", counting)
+    densify_renders = []
+    mapper_module = importlib.import_module("raem_jax.mapping.mapper")
+
+    def recording_render(g, camera, **kw):
+        densify_renders.append((g.capacity, kw.get("pair_capacity")))
+        return render(g, camera, **kw)
+
+    monkeypatch.setattr(mapper_module, "render", recording_render)
     config = dataclasses.replace(SMALL, lr_means=SMALL.lr_means * 1.01)  # a config no other test compiled
     mapper = Mapper(config, seed=0)
     for f in _frames(size=16, count=5):
@@ -299,6 +308,8 @@ def test_one_compile_per_capacity_bucket(monkeypatch):
     variants = {(s.capacity, s.pair_capacity) for s in mapper.steps}
     assert len(variants) == 1
     assert len(traces) == 1
+    # the densify renders of views 1-4 use the bucket's pair table: one compiled render, not one per view
+    assert len(densify_renders) == 4 and set(densify_renders) == variants
 
 
 @pytest.mark.parametrize(
