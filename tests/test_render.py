@@ -17,6 +17,7 @@ from raem_jax.render import (
     project,
     render,
     render_features,
+    render_rgbd,
     sort_keys,
 )
 
@@ -278,6 +279,26 @@ def test_render_features_composites_extra_channels():
     out, extra = render_features(g, cam, jnp.concatenate([g.rgb[:, :1], jnp.ones((SMALL, 1))], 1))
     np.testing.assert_allclose(extra[..., 0], out.rgb[..., 0], atol=1e-12)
     np.testing.assert_allclose(extra[..., 1], out.silhouette, atol=1e-12)
+
+
+def test_render_rgbd_is_render_without_the_silhouette():
+    """The mapping loss's render: color, depth and their gradients bitwise those of ``render``."""
+    rng = np.random.default_rng(8)
+    g = small(random_scene(rng, 50))
+    cam = CAMERAS["rotated"](32, 32)
+    wr, wd = jnp.asarray(rng.normal(size=(32, 32, 3))), jnp.asarray(rng.normal(size=(32, 32)))
+    out = render(g, cam)
+    rgb, depth, overflow = render_rgbd(g, cam)
+    np.testing.assert_array_equal(rgb, out.rgb)
+    np.testing.assert_array_equal(depth, out.depth)
+    assert int(overflow) == int(out.overflow) == 0
+    cap = pair_capacity(g, cam)
+    full = jax.grad(lambda g: jnp.sum(wr * render(g, cam, pair_capacity=cap).rgb) + jnp.sum(wd * jnp.abs(render(g, cam, pair_capacity=cap).depth)))(g)
+    lean = jax.grad(lambda g: jnp.sum(wr * render_rgbd(g, cam, pair_capacity=cap)[0]) + jnp.sum(wd * jnp.abs(render_rgbd(g, cam, pair_capacity=cap)[1])))(g)
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(lean)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="unbatched"):
+        render_rgbd(g, stack_cameras([cam, cam]))
 
 
 def test_bad_arguments():

@@ -32,7 +32,7 @@ from jaxtyping import Array, Float, Int
 
 from ..camera import Camera, stack_cameras
 from ..gaussians import Gaussians
-from ..render import render
+from ..render import render_rgbd
 from .config import MappingConfig
 
 __all__ = ["FitResult", "NonFiniteLoss", "Objective", "View", "Window", "compiled_steps", "fit", "loss_terms", "make_solver", "window_views"]
@@ -82,15 +82,16 @@ def loss_terms(g: Gaussians, window: Window, pair_capacity: int) -> tuple[Array,
     """The weighted color and depth L1 sums over the window's views, and the truncated tiles of their renders.
 
     The views are rendered one after another (``lax.map``), not batched with ``vmap``: the
-    gradient of a batched render was slower on the CPU backend (``docs/benchmarks.md``). A
+    gradient of a batched render was slower on the CPU backend (``docs/benchmarks.md``); the
+    silhouette, which the loss does not read, is not rendered (:func:`raem_jax.render.render_rgbd`). A
     padding slot (weight 0) is not rendered at all (``lax.cond``): its terms are exactly 0.
     """
 
     def terms(view):
-        out = render(g, view.cameras, pair_capacity=pair_capacity)
-        l_rgb = jnp.sum(jnp.abs(out.rgb - view.rgb))
-        l_depth = jnp.sum(view.valid * jnp.abs(out.depth - view.depth))
-        return l_rgb, l_depth, out.overflow
+        rgb, depth, overflow = render_rgbd(g, view.cameras, pair_capacity=pair_capacity)
+        l_rgb = jnp.sum(jnp.abs(rgb - view.rgb))
+        l_depth = jnp.sum(view.valid * jnp.abs(depth - view.depth))
+        return l_rgb, l_depth, overflow
 
     def padding(view):
         zero = jnp.zeros((), g.dtype)

@@ -81,6 +81,7 @@ __all__ = [
     "project",
     "render",
     "render_features",
+    "render_rgbd",
     "resolve_pair_capacity",
     "reverse_traversal",
     "sort_keys",
@@ -174,11 +175,13 @@ def _overflow(bins: TileBins) -> Int[Array, ""]:
     return jnp.sum(cut).astype(jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("tile_capacity", "pair_cap"))
-def _render(gaussians: Gaussians, camera: Camera, extra, tile_capacity, pair_cap):
+@functools.partial(jax.jit, static_argnames=("tile_capacity", "pair_cap", "silhouette"))
+def _render(gaussians: Gaussians, camera: Camera, extra, tile_capacity, pair_cap, silhouette=True):
     proj = project(gaussians, camera)
     bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile_capacity=tile_capacity)
-    feats = [gaussians.rgb, proj.depth[:, None], jnp.ones_like(proj.depth)[:, None]]
+    feats = [gaussians.rgb, proj.depth[:, None]]
+    if silhouette:
+        feats.append(jnp.ones_like(proj.depth)[:, None])
     if extra is not None:
         feats.append(extra)
     image = composite(proj, jnp.concatenate(feats, -1), bins, camera.width, camera.height)
@@ -233,6 +236,35 @@ def render(
     else:
         image, overflow = _render(gaussians, camera, None, tile_capacity, cap)
     return _output(image, overflow)
+
+
+def render_rgbd(
+    gaussians: Gaussians,
+    camera: Camera,
+    *,
+    pair_capacity: int | None = None,
+) -> tuple[Float[Array, "h w 3"], Float[Array, "h w"], Int[Array, ""]]:
+    """Color and z-depth of one view as :func:`render` computes them, without the silhouette.
+
+    The mapping loss's render: one feature fewer to composite and to carry back through the
+    reverse pass. The color and depth, and their gradients, are bitwise those of :func:`render`
+    (the silhouette's zero cotangent only ever added 0).
+
+    Arguments:
+        gaussians: the map.
+        camera: one unbatched :class:`~raem_jax.camera.Camera`.
+        pair_capacity: as for :func:`render`.
+
+    Returns:
+        ``(rgb (h, w, 3), depth (h, w), overflow)``, ``depth = sum w_i z_i``.
+    """
+    fn = "render_rgbd"
+    _check_render_args(fn, gaussians, camera, None)
+    if camera.batch_shape:
+        raise ValueError(f"{fn}: expected one unbatched Camera, got batch shape {camera.batch_shape}")
+    cap = resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
+    image, overflow = _render(gaussians, camera, None, None, cap, silhouette=False)
+    return image[..., :3], image[..., 3], overflow
 
 
 def render_features(
