@@ -43,9 +43,8 @@ def _numpy_sort(keys: np.ndarray) -> tuple[np.ndarray]:
 def _host_sort_lowering(ctx, keys):
     # XLA hands the callback its operand as a NumPy array and takes NumPy results: nothing in the
     # callback calls into JAX. ``jax.pure_callback`` device_puts its arguments first, a transfer
-    # that needs a free thread of XLA's CPU pool; with the pool's threads holding computations that
-    # wait for the one callback running at a time, none is free: two chunks in flight on 2 cores
-    # deadlocked (docs/fisher.md)
+    # that needs a free thread of XLA's CPU pool, and two chunks in flight on 2 cores deadlocked
+    # with both pool threads waiting in its callbacks (docs/fisher.md)
     out, _, _ = mlir.emit_python_callback(
         ctx, _numpy_sort, None, [keys], ctx.avals_in, ctx.avals_out, has_side_effect=False, returns_token=False
     )

@@ -54,13 +54,13 @@ def test_host_sort_batches_along_any_axis(axis):
 
 @pytest.mark.parametrize("workers", [2, 4])
 def test_chunks_with_host_sorts_in_flight_finish(workers):
-    """More computations in flight than the CPU pool has threads, each with host sorts: all finish, in order."""
+    """As many computations in flight as the CPU pool has threads (2 cores), or more, each with host sorts: all finish, in order."""
     import threading
 
     sort_rows = jax.jit(lambda k: jax.lax.map(_backend.sort_keys, k) + jnp.uint32(1))
     keys = [np.random.default_rng(k).integers(0, 2**31, (3, 50_000), dtype=np.uint32) for k in range(6)]
     done = {}
-    thread = threading.Thread(target=lambda: done.setdefault("got", _backend.run_chunks(lambda k: sort_rows(keys[k]), 6, workers)))
+    thread = threading.Thread(target=lambda: done.setdefault("got", _backend.run_chunks(lambda k: sort_rows(keys[k]), 6, workers)), daemon=True)
     thread.start()
     thread.join(timeout=300)
     assert "got" in done, "chunks in flight did not finish (a host callback waiting on XLA's pool?)"

@@ -293,8 +293,9 @@ def test_render_rgbd_is_render_without_the_silhouette():
     np.testing.assert_array_equal(depth, out.depth)
     assert int(overflow) == int(out.overflow) == 0
     cap = pair_capacity(g, cam)
-    full = jax.grad(lambda g: jnp.sum(wr * render(g, cam, pair_capacity=cap).rgb) + jnp.sum(wd * jnp.abs(render(g, cam, pair_capacity=cap).depth)))(g)
-    lean = jax.grad(lambda g: jnp.sum(wr * render_rgbd(g, cam, pair_capacity=cap)[0]) + jnp.sum(wd * jnp.abs(render_rgbd(g, cam, pair_capacity=cap)[1])))(g)
+    loss = lambda rgb, depth: jnp.sum(wr * rgb) + jnp.sum(wd * jnp.abs(depth))  # noqa: E731
+    full = jax.grad(lambda g: (lambda out: loss(out.rgb, out.depth))(render(g, cam, pair_capacity=cap)))(g)
+    lean = jax.grad(lambda g: loss(*render_rgbd(g, cam, pair_capacity=cap)[:2]))(g)
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(lean)):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="unbatched"):
