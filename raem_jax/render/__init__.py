@@ -65,6 +65,7 @@ __all__ = [
     "MIN_PAIR_CAPACITY",
     "TILE",
     "TRANSMITTANCE_MIN",
+    "VJP_CHUNK",
     "ProjectedGaussians",
     "RenderOutput",
     "TileBins",
@@ -87,6 +88,12 @@ __all__ = [
     "sort_keys",
     "tiles_to_image",
 ]
+
+
+#: Slots per loop iteration of the VJP's reverse traversal: a shorter unroll than the forward's
+#: :data:`CHUNK`, whose per-slot work is heavier; the unroll of 16 compiled to slower code
+#: (``docs/benchmarks.md``, "Renderer": the measured unrolls).
+VJP_CHUNK = 3
 
 
 class RenderOutput(eqx.Module):
@@ -136,7 +143,7 @@ def _composite_bwd(res, g_acc):
         return jnp.stack(g_theta + g_feat, -1), (g_after + ctx.weight * g_value, g)
 
     carry = (jnp.zeros_like(trav.transmittance), tuple(g_acc))
-    out = reverse_traversal(proj, features, bins, trav, slot_fn, carry, 4 + n_feat)
+    out = reverse_traversal(proj, features, bins, trav, slot_fn, carry, 4 + n_feat, chunk=VJP_CHUNK)
     out = jnp.where(valid[:, None], out, 0.0)
     return out[:, :2], out[:, 2], out[:, 3], out[:, 4:], None
 
