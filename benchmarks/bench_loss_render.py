@@ -24,17 +24,17 @@ from jax import monitoring
 
 from bench_mapping import capture
 from common import machine
-from raem_jax.mapping import Mapper, MappingConfig, Window
+from raem_jax.mapping import Mapper, MappingConfig, View
 from raem_jax.render import bin_tiles, composite, pair_capacity, project
 from raem_jax.scenes import procedural
 
 
-def loss_gradient(window: Window, cap: int, size: int, silhouette: bool):
+def loss_gradient(window: View, cap: int, size: int, silhouette: bool):
     """The jit-compiled value and gradient of the window's color + 0.5 depth L1 loss."""
 
     def loss(g):
         def one(v):
-            proj = project(g, v.cameras)
+            proj = project(g, v.camera)
             bins = bin_tiles(proj, size, size, cap)
             feats = [g.rgb, proj.depth[:, None]] + ([jnp.ones_like(proj.depth)[:, None]] if silhouette else [])
             img = composite(proj, jnp.concatenate(feats, -1), bins, size, size)
@@ -59,8 +59,8 @@ def main() -> None:
     for f in frames[: args.views]:
         m.add_frame(f)
     g = m.gaussians
-    win = Window.of(m._views[-4:], 4)
-    cap = pair_capacity(g, win.cameras, headroom=1.5)
+    win = jax.tree.map(lambda *x: jnp.stack(x), *m._views[-4:])  # the 4 views stacked, mapped over
+    cap = pair_capacity(g, win.camera, headroom=1.5)
     fns = {s: loss_gradient(win, cap, args.size, s) for s in (True, False)}
     outs = {s: jax.block_until_ready(f(g)) for s, f in fns.items()}
     same = float(outs[True][0]) == float(outs[False][0]) and all(

@@ -32,7 +32,8 @@ from raem_jax.camera import unstack_cameras
 from raem_jax.config import load_config
 from raem_jax.frames import Frame
 from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance
-from raem_jax.mapping import Mapper, MappingConfig, Window, fitting
+from raem_jax.camera import stack_cameras
+from raem_jax.mapping import Mapper, MappingConfig, fitting
 from raem_jax.render import pair_capacity, render
 from raem_jax.scenes import procedural
 
@@ -82,21 +83,22 @@ def iteration_ratio(mapper: Mapper, repeats: int) -> tuple[float, float, int]:
     """Best times (ms) of one full-window iteration and of as many forward renders, and the window size."""
     cfg, g = mapper.config, mapper.gaussians
     size = cfg.window + 1
-    win = Window.of(mapper._views[-size:], size)
-    cap = pair_capacity(g, win.cameras, headroom=cfg.pair_headroom)
-    init, step_fn = fitting.compiled_steps(cfg, cap)
-    state = init(g, win)
+    views = mapper._views[-size:]
+    cameras = stack_cameras([v.camera for v in views])
+    cap = pair_capacity(g, cameras, headroom=cfg.pair_headroom)
+    steps = fitting.compiled_steps(cfg, cap)
+    state = steps.init(g, fitting.window_value_and_grad(steps, g, views))
     forward = jax.jit(lambda g, c: render(g, c, pair_capacity=cap).rgb)
 
-    def step():
-        return step_fn(g, state, win)
+    def step():  # one iteration as the fit runs it: the views' gradients, then the solver's step
+        return steps.step(g, state, fitting.window_value_and_grad(steps, g, views))
 
-    jax.block_until_ready(forward(g, win.cameras))
+    jax.block_until_ready(forward(g, cameras))
     jax.block_until_ready(step())
     tf, ts = [], []
     for _ in range(repeats):
         t = time.perf_counter()
-        jax.block_until_ready(forward(g, win.cameras))
+        jax.block_until_ready(forward(g, cameras))
         tf.append(time.perf_counter() - t)
         t = time.perf_counter()
         jax.block_until_ready(step())

@@ -15,15 +15,16 @@ from raem_jax.mapping import (
     MappingConfig,
     MappingError,
     View,
-    Window,
     densify_mask,
     fit,
     fit_views,
     fitting,
-    loss_terms,
     unproject,
+    view_terms,
+    window_value_and_grad,
     window_views,
 )
+from raem_jax.camera import stack_cameras
 from raem_jax.render import pair_capacity
 
 # ----------------------------------------------------------------------------- fixtures
@@ -186,24 +187,62 @@ def test_frame_without_valid_depth_adds_nothing_and_is_fitted_on_color():
     assert not np.array_equal(np.asarray(before.rgb), np.asarray(mapper.gaussians.rgb))
     # the depth term is zero on this view: its loss is the color L1 alone
     view = View(blind.camera, jnp.asarray(blind.rgb / 255.0), jnp.zeros((16, 16)), jnp.zeros((16, 16)))
-    l_rgb, l_depth, _ = loss_terms(before, Window.of([view]), 4096)
+    l_rgb, l_depth, _ = view_terms(before, view, 4096)
     assert float(l_depth) == 0.0 and float(l_rgb) > 0
 
 
 # ----------------------------------------------------------------------------- the fit
 
 
-def test_window_padding_changes_neither_loss_nor_gradient():
+def _views(g, count=3, size=16) -> list[View]:
+    return [View(f.camera, jnp.asarray(f.rgb / 255.0), jnp.asarray(f.depth, g.dtype), jnp.asarray(f.depth > 0, g.dtype)) for f in _frames(size=size, count=count)]
+
+
+def _direct_loss(views, cap, depth_weight=0.5):
+    """The window loss written out as one function (the reference the per-view evaluation must match)."""
+
+    def loss(g):
+        terms = [view_terms(g, v, cap) for v in views]
+        return sum(l_rgb + depth_weight * l_depth for l_rgb, l_depth, _ in terms)
+
+    return loss
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_window_evaluation_is_the_gradient_of_the_summed_loss(workers):
+    """Per-view values and gradients, summed from host threads, equal autodiff of the whole window's loss."""
     g = _wall()
-    frames = _frames(size=16, count=2)
-    views = [View(f.camera, jnp.asarray(f.rgb / 255.0), jnp.asarray(f.depth, jnp.float64), jnp.asarray(f.depth > 0, jnp.float64)) for f in frames]
-    objective = fitting.Objective(4096, 0.5)
-    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
-    (a, _), ga = value_and_grad(g, Window.of(views))
-    (b, _), gb = value_and_grad(g, Window.of(views, 4))
-    np.testing.assert_allclose(float(a), float(b), rtol=1e-12)
-    for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+    views = _views(g)
+    steps = fitting.compiled_steps(SMALL, 4096)
+    ev = window_value_and_grad(steps, g, views, workers=workers)
+    value, grad = jax.jit(jax.value_and_grad(_direct_loss(views, 4096)))(g)
+    np.testing.assert_allclose(float(ev.value), float(value), rtol=1e-12)
+    for x, y in zip(jax.tree.leaves(ev.grad), jax.tree.leaves(grad)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-10, atol=1e-12)
+    # the sum's order is fixed: the same bits whatever the number of threads
+    assert _same(ev.grad, window_value_and_grad(steps, g, views, workers=3).grad)
+
+
+def test_solver_step_on_the_supplied_gradient_equals_a_step_on_the_loss():
+    """optimistix's step through WindowLoss is the step it takes when it differentiates the loss itself."""
+    g = _wall()
+    views = _views(g)
+    steps = fitting.compiled_steps(SMALL, 4096)
+    solver = fitting.make_solver(SMALL)
+    direct = _direct_loss(views, 4096, SMALL.depth_weight)
+
+    def objective(y, args):
+        return direct(y), jnp.zeros((), jnp.int32)
+
+    f_struct, aux_struct = jax.ShapeDtypeStruct((), g.dtype), jax.ShapeDtypeStruct((), jnp.int32)
+    state = solver.init(objective, g, None, {}, f_struct, aux_struct, frozenset())
+    ours, ours_state = g, steps.init(g, window_value_and_grad(steps, g, views))
+    for _ in range(3):
+        g, state, _ = jax.jit(lambda y, s: solver.step(objective, y, None, {}, s, frozenset()))(g, state)
+        ours, ours_state, loss, _, _ = steps.step(ours, ours_state, window_value_and_grad(steps, ours, views))
+        np.testing.assert_allclose(float(loss), float(state.f), rtol=1e-12)
+    for x, y in zip(jax.tree.leaves(ours), jax.tree.leaves(g)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-9, atol=1e-12)
 
 
 def _observed(g, cam) -> View:
@@ -225,8 +264,8 @@ def test_fit_recovers_a_known_scene():
         rgb=jnp.clip(truth.rgb + jnp.asarray(rng.normal(0.0, 0.2, (1024, 3))), 0.0, 1.0) * active[:, None],
     )
     cams = [_camera(e, 32) for e in EYES]
-    window = Window.of([_observed(truth, c) for c in cams])
-    cap = pair_capacity(truth, window.cameras, headroom=2.0)
+    window = [_observed(truth, c) for c in cams]
+    cap = pair_capacity(truth, stack_cameras(cams), headroom=2.0)
     coarse = MappingConfig(iterations=150, lr_means=1e-4, lr_rgb=5e-3, lr_logit_opacities=2e-2, lr_log_scales=1e-4)
     fine = MappingConfig(iterations=250, lr_means=1e-5, lr_rgb=5e-4, lr_logit_opacities=2e-3, lr_log_scales=1e-5)
     first = fit(start, lambda i: window, coarse, cap)
@@ -286,13 +325,13 @@ def test_deterministic_and_resumable(tmp_path):
 def test_one_compile_per_capacity_bucket(monkeypatch):
     """No retrace per iteration or per view: the loss is traced once per capacity bucket and pair table."""
     traces = []
-    original = fitting.loss_terms
+    original = fitting.view_terms
 
-    def counting(g, window, cap):
-        traces.append((g.capacity, cap, window.rgb.shape))
-        return original(g, window, cap)
+    def counting(g, view, cap):
+        traces.append((g.capacity, cap, view.rgb.shape))
+        return original(g, view, cap)
 
-    monkeypatch.setattr(fitting, "loss_terms", counting)
+    monkeypatch.setattr(fitting, "view_terms", counting)
     densify_renders = []
     mapper_module = importlib.import_module("raem_jax.mapping.mapper")
 
@@ -354,15 +393,15 @@ def test_nan_loss_names_view_and_iteration_and_keeps_the_map(monkeypatch):
     real = fitting.compiled_steps
 
     def poisoned(config, cap):
-        init, step = real(config, cap)
+        steps = real(config, cap)
         calls = []
 
-        def bad_step(g, state, window):
+        def bad_step(g, state, evaluation):
             calls.append(1)
-            g, state, loss, over, done = step(g, state, window)
+            g, state, loss, over, done = steps.step(g, state, evaluation)
             return g, state, loss * (jnp.nan if len(calls) == 3 else 1.0), over, done
 
-        return init, bad_step
+        return fitting.Steps(steps.value_and_grad, steps.init, bad_step)
 
     monkeypatch.setattr(fitting, "compiled_steps", poisoned)
     with pytest.raises(MappingError, match=r"frame 1: the loss became nan at iteration 2"):

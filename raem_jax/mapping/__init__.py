@@ -7,24 +7,25 @@
 """
 
 from .config import MappingConfig
-from .fitting import FitResult, Objective, View, Window, fit, loss_terms, make_solver, window_views
+from .fitting import Evaluation, FitResult, View, WindowLoss, fit, make_solver, view_terms, window_value_and_grad, window_views
 from .initialize import densify_mask, unproject
 from .mapper import Mapper, MappingError, MappingStep, fit_views
 
 __all__ = [
+    "Evaluation",
     "FitResult",
     "Mapper",
     "MappingConfig",
     "MappingError",
     "MappingStep",
-    "Objective",
     "View",
-    "Window",
+    "WindowLoss",
     "densify_mask",
     "fit",
     "fit_views",
-    "loss_terms",
     "make_solver",
     "unproject",
+    "view_terms",
+    "window_value_and_grad",
     "window_views",
 ]

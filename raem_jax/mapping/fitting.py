@@ -13,8 +13,15 @@ The minimiser is ``optimistix.OptaxMinimiser`` wrapping Adam with per-parameter 
 (``rtol = atol = 0``, so it runs its full budget and reports ``max_steps_reached``). Each
 iteration's loss sees a different window, so the solver is stepped by hand through its
 ``init`` / ``step`` / ``terminate`` interface (the loop ``optimistix.minimise`` runs, with the
-window as the per-step ``args``); one jit-compiled step serves every iteration of a capacity
-bucket, window size and pair capacity.
+window's loss as the per-step ``args``).
+
+``L`` is a sum over views, and so is its gradient: every view's term and gradient is one
+compiled call (:func:`view_value_and_grad`, shared by all views of a capacity bucket and pair
+table), the window's views run from host threads (:func:`raem_jax._backend.run_chunks`), and the
+solver's step receives their sum as its objective, a function whose value and gradient at the
+current map are the summed ones (:class:`WindowLoss`). One compiled program per view, not one over
+the whole window: the gradient of the window's views mapped in one program was slower
+(``docs/benchmarks.md``, "Mapping").
 """
 
 from __future__ import annotations
@@ -30,12 +37,33 @@ import optax
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ..camera import Camera, stack_cameras
+from .._backend import run_chunks
+from ..camera import Camera
 from ..gaussians import Gaussians
 from ..render import render_rgbd
 from .config import MappingConfig
 
-__all__ = ["FitResult", "NonFiniteLoss", "Objective", "View", "Window", "compiled_steps", "fit", "loss_terms", "make_solver", "window_views"]
+__all__ = [
+    "CONCURRENT_VIEWS",
+    "FitResult",
+    "NonFiniteLoss",
+    "Evaluation",
+    "Steps",
+    "View",
+    "WindowLoss",
+    "compiled_steps",
+    "fit",
+    "make_solver",
+    "view_terms",
+    "view_value_and_grad",
+    "window_value_and_grad",
+    "window_views",
+]
+
+#: Views of a window whose gradients are computed at once, each from its own host thread (a CPU
+#: speed path, :func:`raem_jax._backend.run_chunks`; results do not depend on it).
+CONCURRENT_VIEWS = 2
+
 
 class View(eqx.Module):
     """One captured view as the loss reads it: camera, rgb in [0, 1], z-depth and its validity."""
@@ -46,74 +74,54 @@ class View(eqx.Module):
     valid: Float[Array, "h w"]
 
 
-class Window(eqx.Module):
-    """The stacked views of one iteration's loss (batch V), each with a weight (0 for padding)."""
+def view_terms(g: Gaussians, view: View, pair_capacity: int) -> tuple[Array, Array, Int[Array, ""]]:
+    """One view's color and depth L1 sums, and the truncated tiles of its render.
 
-    cameras: Camera
-    rgb: Float[Array, "v h w 3"]
-    depth: Float[Array, "v h w"]
-    valid: Float[Array, "v h w"]
-    weight: Float[Array, " v"]
-
-    @classmethod
-    def of(cls, views: Sequence[View], size: int | None = None) -> "Window":
-        """Stack views of one image size, padded to ``size`` slots with weight-0 copies of the last view.
-
-        A fixed size lets one compiled step serve the first views too (fewer than ``window``
-        earlier views exist there); a weight-0 slot adds nothing to the loss or its gradient.
-        """
-        views = list(views)
-        n = len(views)
-        size = n if size is None else size
-        if size < n:
-            raise ValueError(f"Window.of: {n} views do not fit {size} slots")
-        views += [views[-1]] * (size - n)
-        dtype = views[0].rgb.dtype
-        return cls(
-            stack_cameras([v.camera for v in views]),
-            jnp.stack([v.rgb for v in views]),
-            jnp.stack([v.depth for v in views]),
-            jnp.stack([v.valid for v in views]),
-            jnp.asarray([1.0] * n + [0.0] * (size - n), dtype),
-        )
+    The silhouette, which the loss does not read, is not rendered
+    (:func:`raem_jax.render.render_rgbd`).
+    """
+    rgb, depth, overflow = render_rgbd(g, view.camera, pair_capacity=pair_capacity)
+    l_rgb = jnp.sum(jnp.abs(rgb - view.rgb))
+    l_depth = jnp.sum(view.valid * jnp.abs(depth - view.depth))
+    return l_rgb, l_depth, overflow
 
 
-def loss_terms(g: Gaussians, window: Window, pair_capacity: int) -> tuple[Array, Array, Int[Array, ""]]:
-    """The weighted color and depth L1 sums over the window's views, and the truncated tiles of their renders.
+class Evaluation(eqx.Module):
+    """A loss value at a map, its gradient there (a :class:`Gaussians` of partials) and the truncated tiles."""
 
-    The views are rendered one after another (``lax.map``), not batched with ``vmap``: the
-    gradient of a batched render was slower on the CPU backend (``docs/benchmarks.md``); the
-    silhouette, which the loss does not read, is not rendered (:func:`raem_jax.render.render_rgbd`). A
-    padding slot (weight 0) is not rendered at all (``lax.cond``): its terms are exactly 0.
+    value: Float[Array, ""]
+    grad: Gaussians
+    overflow: Int[Array, ""]
+
+
+@jax.custom_vjp
+def _supplied(g: Gaussians, value, grad):
+    """``value``, whose gradient with respect to ``g`` is ``grad`` (both computed beforehand at this ``g``)."""
+    return value
+
+
+def _supplied_fwd(g, value, grad):
+    return value, grad
+
+
+def _supplied_bwd(grad, cotangent):
+    zero = jax.tree.map(jnp.zeros_like, grad)
+    return jax.tree.map(lambda x: cotangent * x, grad), jnp.zeros_like(cotangent), zero
+
+
+_supplied.defvjp(_supplied_fwd, _supplied_bwd)
+
+
+class WindowLoss(eqx.Module):
+    """``L(g; window)`` as the solver's step evaluates it: the value and gradient at ``g`` summed over the views.
+
+    ``args`` is the window's :class:`Evaluation` at the map the step starts from (the only point the
+    step evaluates its objective at); a custom VJP returns its gradient. The overflow count is the
+    auxiliary output.
     """
 
-    def terms(view):
-        rgb, depth, overflow = render_rgbd(g, view.cameras, pair_capacity=pair_capacity)
-        l_rgb = jnp.sum(jnp.abs(rgb - view.rgb))
-        l_depth = jnp.sum(view.valid * jnp.abs(depth - view.depth))
-        return l_rgb, l_depth, overflow
-
-    def padding(view):
-        zero = jnp.zeros((), g.dtype)
-        return zero, zero, jnp.zeros((), jnp.int32)
-
-    def one(view):
-        l_rgb, l_depth, overflow = jax.lax.cond(view.weight > 0, terms, padding, view)
-        return view.weight * l_rgb, view.weight * l_depth, overflow
-
-    l_rgb, l_depth, overflow = jax.lax.map(one, window)
-    return jnp.sum(l_rgb), jnp.sum(l_depth), jnp.sum(overflow)
-
-
-class Objective(eqx.Module):
-    """``L(g; window)`` of the module docstring, with the overflow count as auxiliary output."""
-
-    pair_capacity: int = eqx.field(static=True)
-    depth_weight: float = eqx.field(static=True)
-
-    def __call__(self, g: Gaussians, window: Window) -> tuple[Array, Int[Array, ""]]:
-        l_rgb, l_depth, overflow = loss_terms(g, window, self.pair_capacity)
-        return l_rgb + self.depth_weight * l_depth, overflow
+    def __call__(self, g: Gaussians, args: Evaluation) -> tuple[Array, Int[Array, ""]]:
+        return _supplied(g, args.value, args.grad), args.overflow
 
 
 def _labels(g: Gaussians) -> Gaussians:
@@ -135,36 +143,74 @@ def make_solver(config: MappingConfig) -> optx.OptaxMinimiser:
 _STEP_FIELDS = ("depth_weight", "lr_means", "lr_rgb", "lr_logit_opacities", "lr_log_scales", "adam_eps")
 
 
-def compiled_steps(config: MappingConfig, pair_capacity: int):
-    """The jit-compiled ``(init, step)`` of a fit, cached per config and pair capacity.
+class Steps(eqx.Module):
+    """The jit-compiled parts of a fit (see :func:`compiled_steps`)."""
 
-    ``init(g, window)`` is the solver's fresh state; ``step(g, state, window)`` takes one Adam
-    step on ``window``'s loss and returns (new map, state, loss before the step, overflow, done).
-    The solver and objective are closed over rather than passed, so a call hashes no optax
-    closures; the map's capacity and the window's shapes select the compiled variant. Configs
-    that differ only outside the optimizer and loss (iterations, window, densification) share them.
+    value_and_grad: Callable = eqx.field(static=True)
+    init: Callable = eqx.field(static=True)
+    step: Callable = eqx.field(static=True)
+
+
+def compiled_steps(config: MappingConfig, pair_capacity: int) -> Steps:
+    """The jit-compiled parts of a fit, cached per optimizer and loss settings and pair capacity.
+
+    ``value_and_grad(g, view)`` is one view's :class:`Evaluation` of ``L``; ``init(g, evaluation)``
+    the solver's fresh state; ``step(g, state, evaluation)`` one Adam step on the window's summed
+    evaluation, returning (new map, state, loss before the step, overflow, done). The solver and
+    objective are closed over rather than passed, so a call hashes no optax closures; the map's
+    capacity and the views' shapes select the compiled variant. Configs that differ only outside
+    the optimizer and loss (iterations, window, densification) share them.
     """
     return _compiled_steps(MappingConfig(**{f: getattr(config, f) for f in _STEP_FIELDS}), int(pair_capacity))
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled_steps(config: MappingConfig, pair_capacity: int):
+def _compiled_steps(config: MappingConfig, pair_capacity: int) -> Steps:
     solver = make_solver(config)
-    objective = Objective(int(pair_capacity), float(config.depth_weight))
+    objective = WindowLoss()
+    depth_weight = float(config.depth_weight)
 
     @jax.jit
-    def init(g: Gaussians, window: Window):
+    def value_and_grad(g: Gaussians, view: View) -> Evaluation:
+        def loss(g):
+            l_rgb, l_depth, overflow = view_terms(g, view, pair_capacity)
+            return l_rgb + depth_weight * l_depth, overflow
+
+        (value, overflow), grad = jax.value_and_grad(loss, has_aux=True)(g)
+        return Evaluation(value, grad, overflow)
+
+    @jax.jit
+    def init(g: Gaussians, evaluation: Evaluation):
         f_struct = jax.ShapeDtypeStruct((), g.dtype)
         aux_struct = jax.ShapeDtypeStruct((), jnp.int32)
-        return solver.init(objective, g, window, {}, f_struct, aux_struct, frozenset())
+        return solver.init(objective, g, evaluation, {}, f_struct, aux_struct, frozenset())
 
     @jax.jit
-    def step(g: Gaussians, state, window: Window):
-        g, state, overflow = solver.step(objective, g, window, {}, state, frozenset())
-        done, _ = solver.terminate(objective, g, window, {}, state, frozenset())
+    def step(g: Gaussians, state, evaluation: Evaluation):
+        g, state, overflow = solver.step(objective, g, evaluation, {}, state, frozenset())
+        done, _ = solver.terminate(objective, g, evaluation, {}, state, frozenset())
         return g, state, state.f, overflow, done
 
-    return init, step
+    return Steps(value_and_grad, init, step)
+
+
+_add = jax.jit(jnp.add)
+
+
+def window_value_and_grad(steps: Steps, g: Gaussians, views: Sequence[View], *, workers: int = CONCURRENT_VIEWS) -> Evaluation:
+    """The window loss's :class:`Evaluation` at ``g``: the views' evaluations, summed in view order.
+
+    The views are evaluated ``workers`` at a time from host threads; the sum's order is fixed, so the
+    result does not depend on ``workers``.
+    """
+    views = list(views)
+    if not views:
+        raise ValueError("window_value_and_grad: the window holds no view")
+    parts = run_chunks(lambda k: steps.value_and_grad(g, views[k]), len(views), workers)
+    total = parts[0]
+    for part in parts[1:]:
+        total = jax.tree.map(_add, total, part)
+    return total
 
 
 class FitResult(eqx.Module):
@@ -186,7 +232,7 @@ class NonFiniteLoss(ValueError):
 
 def fit(
     g: Gaussians,
-    window_at: Callable[[int], Window],
+    window_at: Callable[[int], Sequence[View]],
     config: MappingConfig,
     pair_capacity: int,
     *,
@@ -197,7 +243,7 @@ def fit(
     **Arguments:**
 
     - `g`: the map to start from (its capacity and active mask stay fixed).
-    - `window_at`: the keyframe window of iteration ``i`` (0-based).
+    - `window_at`: the keyframe window of iteration ``i`` (0-based): its views, at least one.
     - `config`: learning rates, depth weight and iteration budget.
     - `pair_capacity`: the static size of the renders' tile lists.
     - `on_iteration`: called with ``(i, loss)`` after every iteration (progress reports).
@@ -208,12 +254,15 @@ def fit(
     """
     if config.iterations == 0:
         return FitResult(g, (), "max_steps_reached", 0)
-    init, step = compiled_steps(config, int(pair_capacity))
-    state = init(g, window_at(0))
+    steps = compiled_steps(config, int(pair_capacity))
+    state = None
     losses: list[float] = []
     overflow, result = 0, optx.RESULTS.nonlinear_max_steps_reached
     for i in range(config.iterations):
-        g, state, loss, over, done = step(g, state, window_at(i))
+        evaluation = window_value_and_grad(steps, g, window_at(i))
+        if state is None:
+            state = steps.init(g, evaluation)
+        g, state, loss, over, done = steps.step(g, state, evaluation)
         loss = float(loss)
         if not np.isfinite(loss):
             raise NonFiniteLoss(i, loss)

@@ -10,8 +10,8 @@
 3. *prune*: deactivate Gaussians with opacity below ``config.min_opacity``.
 
 Capacities grow in power-of-two buckets (:meth:`Gaussians.append`), at least
-``config.capacity_headroom`` times the Gaussians when the map outgrows one, and windows are padded
-to a fixed size, so one compiled step serves a bucket over several views. The renders' pair table
+``config.capacity_headroom`` times the Gaussians when the map outgrows one, and every view of a window
+is evaluated by the same compiled call, so one compiled gradient serves a bucket over several views. The renders' pair table
 is sized per bucket from every captured view with ``config.pair_headroom`` and resized only when
 the views come to need more than it holds; a fit that still reports truncated tiles (its
 Gaussians moved or grew past the headroom) is redone from the map before it with a doubled table.
@@ -39,7 +39,7 @@ from ..frames import Frame, FrameLike, camera_from_dict, camera_to_dict
 from ..gaussians import MIN_CAPACITY, Gaussians
 from ..render import pair_capacity, render
 from .config import MappingConfig
-from .fitting import NonFiniteLoss, View, Window, fit, window_views
+from .fitting import NonFiniteLoss, View, fit, window_views
 from .initialize import densify_mask, unproject
 
 __all__ = ["Mapper", "MappingError", "MappingStep", "fit_views"]
@@ -194,8 +194,8 @@ class Mapper:
         if pair_capacity(g, cameras) > cap:  # the bucket's table is too small for the views now: resize it
             cap = pair_capacity(g, cameras, headroom=cfg.pair_headroom)
 
-        def window_at(i: int) -> Window:
-            return Window.of([views[j] for j in window_views(self.seed, k, i, cfg.window)], cfg.window + 1)
+        def window_at(i: int) -> list[View]:
+            return [views[j] for j in window_views(self.seed, k, i, cfg.window)]
 
         for _ in range(MAX_REFITS):
             try:
