@@ -28,11 +28,10 @@ import numpy as np
 
 from common import machine, peak_rss_mb
 from raem_jax import metrics, risk
-from raem_jax.camera import unstack_cameras
+from raem_jax.camera import stack_cameras, unstack_cameras
 from raem_jax.config import load_config
 from raem_jax.frames import Frame
 from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance
-from raem_jax.camera import stack_cameras
 from raem_jax.mapping import Mapper, MappingConfig, fitting
 from raem_jax.render import pair_capacity, render
 from raem_jax.scenes import procedural

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from raem_jax import Frame, Gaussians, look_at, render, render_features
+from raem_jax.camera import stack_cameras
 from raem_jax.config import ConfigError, load_config
 from raem_jax.mapping import (
     Mapper,
@@ -24,7 +25,6 @@ from raem_jax.mapping import (
     window_value_and_grad,
     window_views,
 )
-from raem_jax.camera import stack_cameras
 from raem_jax.render import pair_capacity
 
 # ----------------------------------------------------------------------------- fixtures

@@ -16,8 +16,8 @@ iteration's loss sees a different window, so the solver is stepped by hand throu
 window's loss as the per-step ``args``).
 
 ``L`` is a sum over views, and so is its gradient: every view's term and gradient is one
-compiled call (:func:`view_value_and_grad`, shared by all views of a capacity bucket and pair
-table), the window's views run from host threads (:func:`raem_jax._backend.run_chunks`), and the
+compiled call (``value_and_grad`` of :func:`compiled_steps`, shared by all views of a capacity
+bucket and pair table), the window's views run from host threads (:func:`raem_jax._backend.run_chunks`), and the
 solver's step receives their sum as its objective, a function whose value and gradient at the
 current map are the summed ones (:class:`WindowLoss`). One compiled program per view, not one over
 the whole window: the gradient of the window's views mapped in one program was slower
@@ -55,7 +55,6 @@ __all__ = [
     "fit",
     "make_solver",
     "view_terms",
-    "view_value_and_grad",
     "window_value_and_grad",
     "window_views",
 ]
