@@ -150,6 +150,26 @@ def test_densify_mask_matches_pixelwise_rule(seed):
             assert got[v, u] == expect, (v, u)
 
 
+@pytest.mark.parametrize("cap", [0.3, 1.0])
+def test_densify_cap_admits_new_surfaces_that_fill_most_of_the_view(cap):
+    """Most of the view sees a surface 0.5-2 m in front of the map: the median error is that gap, so
+    SPEC 5's uncapped threshold (50 x median) admits none of it; a cap admits the pixels whose gap
+    exceeds it (a per-pixel loop as reference)."""
+    rng = np.random.default_rng(3)
+    h, w = 9, 11
+    depth = rng.uniform(1.0, 2.0, (h, w))
+    sil = np.ones((h, w))
+    gap = np.where(rng.random((h, w)) < 0.7, rng.uniform(0.5, 2.0, (h, w)), rng.normal(0.0, 0.01, (h, w)))
+    rendered = depth + gap
+    assert not densify_mask(sil, rendered, depth).any()
+    got = densify_mask(sil, rendered, depth, depth_error_cap=cap)
+    median = np.median(np.abs(gap))
+    for v in range(h):
+        for u in range(w):
+            assert got[v, u] == (gap[v, u] > min(50 * median, cap)), (v, u)
+    assert got.sum() > 0.3 * h * w
+
+
 def test_densification_adds_gaussians_only_where_the_map_misses():
     """A box in front of the mapped wall and an uncovered area gain Gaussians; invalid pixels never do."""
     frames = _frames(size=16, count=1)

@@ -34,6 +34,8 @@ class MappingConfig:
     silhouette_threshold: float = 0.5
     #: ... or where the rendered depth is behind the observed one by more than this x the median error.
     depth_error_factor: float = 50.0
+    #: ... with that threshold capped at this many meters (None: SPEC 5's rule, uncapped).
+    depth_error_cap: float | None = None
     #: Prune Gaussians whose opacity falls below this after a view's fit.
     min_opacity: float = 0.005
     #: Densify from every ``stride``-th pixel in each axis (sigma scales with it); 1 = every pixel.
@@ -52,6 +54,8 @@ class MappingConfig:
             check_number(fn, name, getattr(self, name), lo=0.0, lo_open=True)
         for name in ("depth_weight", "silhouette_threshold", "depth_error_factor"):
             check_number(fn, name, getattr(self, name), lo=0.0)
+        if self.depth_error_cap is not None:
+            check_number(fn, "depth_error_cap", self.depth_error_cap, lo=0.0, lo_open=True)
         check_number(fn, "min_opacity", self.min_opacity, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
         for name in ("pair_headroom", "capacity_headroom"):
             check_number(fn, name, getattr(self, name), lo=1.0)

@@ -76,6 +76,7 @@ def densify_mask(
     *,
     silhouette_threshold: float = 0.5,
     depth_error_factor: float = 50.0,
+    depth_error_cap: float | None = None,
 ) -> Bool[np.ndarray, "h w"]:
     """The pixels of a new view to add Gaussians at (SPEC 5), as SplaTAM does.
 
@@ -83,6 +84,10 @@ def densify_mask(
     ``silhouette_threshold``, or where the map's surface lies behind the observation: rendered
     depth (``sum w z``) greater than the observed depth by more than ``depth_error_factor`` times
     the median absolute depth error over the valid pixels. Invalid pixels never qualify.
+
+    ``depth_error_cap`` (meters; ``None``, SPEC 5's rule, by default) caps that threshold. When most
+    of a view sees new surfaces in front of the map, the median error is itself one of them and the
+    uncapped threshold admits none (``docs/mapping.md``).
     """
     depth = np.asarray(depth, dtype=np.float64)
     rendered = np.asarray(rendered_depth, dtype=np.float64)
@@ -91,5 +96,8 @@ def densify_mask(
         return valid
     error = np.where(valid, np.abs(rendered - depth), 0.0)
     median = float(np.median(error[valid]))
-    behind = (rendered > depth) & (error > depth_error_factor * median)
+    threshold = depth_error_factor * median
+    if depth_error_cap is not None:
+        threshold = min(threshold, float(depth_error_cap))
+    behind = (rendered > depth) & (error > threshold)
     return valid & ((np.asarray(silhouette) < silhouette_threshold) | behind)

@@ -167,7 +167,8 @@ class Mapper:
             cap = max(self._pair_capacity.get(g.capacity, 0), pair_capacity(g, frame.camera))
             out = render(g, frame.camera, pair_capacity=cap)
             mask = densify_mask(np.asarray(out.silhouette), np.asarray(out.depth), frame.depth,
-                                silhouette_threshold=cfg.silhouette_threshold, depth_error_factor=cfg.depth_error_factor)
+                                silhouette_threshold=cfg.silhouette_threshold, depth_error_factor=cfg.depth_error_factor,
+                                depth_error_cap=cfg.depth_error_cap)
         new = unproject(frame.rgb, frame.depth, frame.camera, stride=cfg.stride, mask=mask, dtype=self.dtype)
         if new.capacity == 0:
             return g
