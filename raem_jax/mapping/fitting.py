@@ -193,7 +193,7 @@ def _compiled_steps(config: MappingConfig, pair_capacity: int) -> Steps:
     return Steps(value_and_grad, init, step)
 
 
-_add = jax.jit(jnp.add)
+_add = jax.jit(lambda a, b: jax.tree.map(jnp.add, a, b))  # two evaluations, leaf by leaf, in one call
 
 
 def window_value_and_grad(steps: Steps, g: Gaussians, views: Sequence[View], *, workers: int = CONCURRENT_VIEWS) -> Evaluation:
@@ -208,7 +208,7 @@ def window_value_and_grad(steps: Steps, g: Gaussians, views: Sequence[View], *, 
     parts = run_chunks(lambda k: steps.value_and_grad(g, views[k]), len(views), workers)
     total = parts[0]
     for part in parts[1:]:
-        total = jax.tree.map(_add, total, part)
+        total = _add(total, part)
     return total
 
 
