@@ -22,7 +22,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike, Bool, Real
+from jaxtyping import Array, ArrayLike, Bool, Real
 
 __all__ = [
     "Means",
@@ -36,6 +36,7 @@ __all__ = [
     "check_number",
     "check_positive_int",
     "checked_jit",
+    "device_array",
     "float_leaf",
     "is_traced",
     "pow2_ceil",
@@ -108,8 +109,20 @@ def checked_jit(fn: Callable, **jit_kwargs) -> Callable:
     return call
 
 
+def device_array(x: np.ndarray) -> Array:
+    """A NumPy array moved to the default device, its dtype canonicalized as ``jnp.asarray`` does.
+
+    A transfer: ``jnp.asarray`` of a NumPy array compiles a small XLA program for every new shape
+    (JAX 0.10), which the mapper's per-view bookkeeping would pay on every view.
+    """
+    x = np.asarray(x)
+    return jax.device_put(x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False))
+
+
 def float_leaf(x):
     """``x`` as a JAX array of a floating dtype (integers and bools become the default float)."""
+    if isinstance(x, np.ndarray) and np.issubdtype(x.dtype, np.floating):
+        return device_array(x)
     x = jnp.asarray(x)
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import float_leaf, is_traced, pow2_ceil
+from ._checks import device_array, float_leaf, is_traced, pow2_ceil
 
 __all__ = [
     "Gaussians",
@@ -135,12 +135,7 @@ class Gaussians(eqx.Module):
             logits = np.log(op) - np.log1p(-op)
         rgb = np.full((n, 3), 0.5) if rgb is None else np.broadcast_to(np.asarray(rgb, dtype=float), (n, 3))
         dtype = dtype or jnp.result_type(float)
-        g = cls(
-            jnp.asarray(means, dtype),
-            jnp.asarray(np.log(sigmas), dtype),
-            jnp.asarray(logits, dtype),
-            jnp.asarray(rgb, dtype),
-        )
+        g = cls(*(device_array(np.asarray(x, dtype)) for x in (means, np.log(sigmas), logits, rgb)))
         if capacity is not None:
             g = g.with_capacity(bucket_capacity(n) if capacity == "bucket" else int(capacity))
         return g
@@ -192,7 +187,7 @@ class Gaussians(eqx.Module):
         The value is an ``int``; calling it (``g.num_active()``, the older method form) returns the
         same number, so existing callers keep working.
         """
-        return _Count(int(np.asarray(self.active_bool).sum()))
+        return _Count(len(self._active_slots()))
 
     @property
     def sigmas(self) -> Float[Array, " n"]:
@@ -215,30 +210,47 @@ class Gaussians(eqx.Module):
 
     # ---------------------------------------------------------------- capacity management
     def with_capacity(self, capacity: int) -> "Gaussians":
-        """Pad (with inactive slots) to ``capacity``; the active mask is materialized."""
+        """Pad (with inactive slots) to ``capacity``; the active mask is materialized.
+
+        A concrete map is padded on the host (NumPy copies, the same values), so this per-view
+        bookkeeping compiles no XLA program per shape; a traced one with ``jnp``.
+        """
         n = self.capacity
         if capacity < n:
             raise ValueError(f"with_capacity: capacity {capacity} is below the current size {n}")
+        xp = jnp if is_traced(self) else np
+        if xp is jnp:
+            mask = self.mask
+        else:
+            mask = np.ones(n, self.dtype) if self.active is None else np.asarray(self.active).astype(self.dtype)
 
         def padded(x, fill):
             if x is None:
                 return None
-            rows = jnp.broadcast_to(jnp.asarray(fill, x.dtype), (capacity - n,) + x.shape[1:])
-            return jnp.concatenate([x, rows])
+            x = xp.asarray(x)
+            rows = xp.broadcast_to(xp.asarray(fill, x.dtype), (capacity - n,) + x.shape[1:])
+            out = xp.concatenate([x, rows])
+            return out if xp is jnp else device_array(out)
 
         return Gaussians(
             padded(self.means, 0.0),
             padded(self.log_scales, 0.0),
             padded(self.logit_opacities, INACTIVE_LOGIT),
             padded(self.rgb, 0.0),
-            padded(self.mask, 0.0),
+            padded(mask, 0.0),
             padded(self.log_scales_xyz, 0.0),
             padded(self.quats, [1.0, 0.0, 0.0, 0.0]),
         )
 
+    def _active_slots(self) -> np.ndarray:
+        """Indices of the active slots of a concrete map, read on the host."""
+        if self.active is None:
+            return np.arange(self.capacity)
+        return np.flatnonzero(np.asarray(self.active) > 0.5)
+
     def _select(self, index) -> "Gaussians":
-        """The Gaussians at ``index`` (concrete integer array), all marked active."""
-        take = lambda x: None if x is None else x[index]  # noqa: E731
+        """The Gaussians at ``index`` (concrete integer array), all marked active (gathered on the host)."""
+        take = lambda x: None if x is None else device_array(np.asarray(x)[index])  # noqa: E731
         return Gaussians(
             take(self.means),
             take(self.log_scales),
@@ -251,7 +263,7 @@ class Gaussians(eqx.Module):
 
     def compact(self, *, min_capacity: int = MIN_CAPACITY) -> "Gaussians":
         """Move the active Gaussians to the front, in order, into the smallest fitting bucket."""
-        keep = np.flatnonzero(np.asarray(self.active_bool))
+        keep = self._active_slots()
         return self._select(keep).with_capacity(bucket_capacity(len(keep), min_capacity=min_capacity))
 
     def append(self, other: "Gaussians", *, min_capacity: int = MIN_CAPACITY) -> "Gaussians":
@@ -264,13 +276,12 @@ class Gaussians(eqx.Module):
             raise ValueError("append: cannot mix isotropic and anisotropic scenes")
         if self.dtype != other.dtype:
             raise ValueError(f"append: dtypes differ ({self.dtype} vs {other.dtype})")
-        a = np.flatnonzero(np.asarray(self.active_bool))
-        b = np.flatnonzero(np.asarray(other.active_bool))
+        a, b = self._active_slots(), other._active_slots()
         total = len(a) + len(b)
         capacity = max(self.capacity, bucket_capacity(total, min_capacity=min_capacity))
 
         mine, theirs = self._select(a), other._select(b)
-        merged = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), mine, theirs)
+        merged = jax.tree.map(lambda x, y: device_array(np.concatenate([np.asarray(x), np.asarray(y)])), mine, theirs)
         return merged.with_capacity(capacity)
 
     def prune(self, keep) -> "Gaussians":

@@ -1,10 +1,13 @@
 """The Gaussian scene pytree (SPEC 3): capacity buckets, active mask, gradients and optax updates."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from jax import monitoring
 
 from raem_jax import Gaussians, bucket_capacity
 from raem_jax.gaussians import INACTIVE_LOGIT, quat_to_rotmat
@@ -48,6 +51,42 @@ def test_append_prune_compact_keep_order_and_buckets():
     np.testing.assert_allclose(compact.means[:350], a.means[::2])
     small = scene(10).prune_transparent(0.5)
     np.testing.assert_array_equal(np.asarray(small.active_bool), np.asarray(scene(10).opacities >= 0.5))
+
+
+@pytest.mark.parametrize("anisotropic", [False, True])
+def test_with_capacity_on_the_host_equals_the_traced_padding(anisotropic):
+    g = scene(37, 3).prune(np.arange(37) % 3 > 0)
+    if anisotropic:
+        rng = np.random.default_rng(4)
+        g = dataclasses.replace(g, log_scales_xyz=jnp.asarray(rng.normal(size=(37, 3))), quats=jnp.asarray(rng.normal(size=(37, 4))))
+    host = g.with_capacity(64)
+    traced = jax.jit(lambda g: g.with_capacity(64))(g)
+    for a, b in zip(jax.tree.leaves(host), jax.tree.leaves(traced), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert scene(5).with_capacity(8).num_active == 5  # no mask given: all active, padding inactive
+
+
+def test_append_and_compact_of_new_sizes_compile_nothing():
+    # the mapper appends a new size every view: host copies, no XLA program per shape
+    events = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            events.append(duration)
+
+    base = scene(300, 5).with_capacity(1024)
+    keep = np.arange(1024) % 5 > 0
+    base.prune(keep)  # pruning is elementwise on the fixed capacity: compiled once, here
+    monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for n in (101, 102, 257):
+            merged = base.append(scene(n, n)).prune(keep).compact()
+            assert merged.capacity == 1024 and merged.num_active == sum(i % 5 > 0 for i in range(300 + n))
+    finally:
+        monitoring.unregister_event_duration_listener(listener)
+    assert events == []
+    np.testing.assert_array_equal(np.asarray(merged.means[:4]), np.asarray(base.means[1:5]))
 
 
 def test_grad_and_adam_leave_the_mask_alone():

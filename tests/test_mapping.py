@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import monitoring
 
 from raem_jax import Frame, Gaussians, look_at, render, render_features
 from raem_jax.camera import stack_cameras
@@ -362,8 +363,21 @@ def test_one_compile_per_capacity_bucket(monkeypatch):
     monkeypatch.setattr(mapper_module, "render", recording_render)
     config = dataclasses.replace(SMALL, lr_means=SMALL.lr_means * 1.01)  # a config no other test compiled
     mapper = Mapper(config, seed=0)
-    for f in _frames(size=16, count=5):
-        mapper.add_frame(f)
+    compiles = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append((len(mapper.frames), duration))
+
+    monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for f in _frames(size=16, count=5):
+            mapper.add_frame(f)
+    finally:
+        monitoring.unregister_event_duration_listener(listener)
+    # once the bucket's programs exist (views 0 and 1), a view compiles nothing, though each adds
+    # a new number of Gaussians and the window grows
+    assert {view for view, _ in compiles} <= {0, 1}
     variants = {(s.capacity, s.pair_capacity) for s in mapper.steps}
     assert len(variants) == 1
     assert len(traces) == 1

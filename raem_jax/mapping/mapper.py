@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import MissingFileError, atomic_write
-from ..camera import Camera, stack_cameras
+from ..camera import Camera
 from ..config import dump_config, load_config
 from ..frames import Frame, FrameLike, camera_from_dict, camera_to_dict
 from ..gaussians import MIN_CAPACITY, Gaussians
@@ -190,10 +190,10 @@ class Mapper:
         g = self._densify(frame)
         after_densify = int(np.asarray(g.active_bool).sum())
         views = self._views + [self._view(frame)]
-        cameras = stack_cameras([v.camera for v in views])
+        # counted view by view: one compiled count per bucket, whatever the number of views
         cap = self._pair_capacity.get(g.capacity, 0)
-        if pair_capacity(g, cameras) > cap:  # the bucket's table is too small for the views now: resize it
-            cap = pair_capacity(g, cameras, headroom=cfg.pair_headroom)
+        if max(pair_capacity(g, v.camera) for v in views) > cap:  # the bucket's table is too small for the views now
+            cap = max(pair_capacity(g, v.camera, headroom=cfg.pair_headroom) for v in views)
 
         def window_at(i: int) -> list[View]:
             return [views[j] for j in window_views(self.seed, k, i, cfg.window)]
