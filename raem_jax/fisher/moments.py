@@ -47,9 +47,9 @@ XX, XY, XD, YY, YD, DD, OO, WW, ZU, ZV, ZR = range(11)
 GEO_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2), (3, 3))
 #: Slots per chunk of the forward pass and of the moment pass of a Fisher diagonal (the moment
 #: pass's slot function is heavier than the VJP's and prefers fewer unrolled slots; measured, see
-#: docs/benchmarks.md).
+#: docs/benchmarks.md, "Where the code's choices are measured").
 FORWARD_CHUNK = 8
-REVERSE_CHUNK = 8
+REVERSE_CHUNK = 4
 
 
 # ---------------------------------------------------------------------------------- packing
