@@ -92,7 +92,7 @@ __all__ = [
 
 #: Slots per loop iteration of the VJP's reverse traversal: a shorter unroll than the forward's
 #: :data:`CHUNK`, whose per-slot work is heavier; the unroll of 16 compiled to slower code
-#: (``docs/benchmarks.md``, "Renderer": the measured unrolls).
+#: (``docs/benchmarks.md``, "Mapping", "Faster iterations": the measured unrolls).
 VJP_CHUNK = 3
 
 
