@@ -8,6 +8,8 @@ experiment does (candidate poses around the path, in free space: ``sample_candid
 fits them one by one with :class:`raem_jax.mapping.Mapper`, and after 6 and 11 views (``--views``)
 prints: training-view PSNR and depth L1 on valid pixels, held-out-view PSNR and depth L1 on
 covered pixels (rendered silhouette > 0.5; of the rendered depth and of the expected depth D / S),
+the share of those pixels that are well sampled (a training view saw their surface within 60
+degrees of its normal, ``surface_sampling >= 0.5``) and the PSNR and depth L1 on them alone,
 the Gaussian count, the mean closest-distance W2 along
 the path (SPEC 9) of the fitted map and of the unfitted one (the same densification, 0
 iterations), the wall time so far (compilation included) and peak RSS. Then, on the final map, one
@@ -32,7 +34,7 @@ from raem_jax.camera import stack_cameras, unstack_cameras
 from raem_jax.config import load_config
 from raem_jax.frames import Frame
 from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance
-from raem_jax.mapping import Mapper, MappingConfig, fitting
+from raem_jax.mapping import Mapper, MappingConfig, fitting, surface_sampling, view_quality
 from raem_jax.render import pair_capacity, render
 from raem_jax.scenes import procedural
 
@@ -43,33 +45,27 @@ def capture(scene, n: int, seed: int, size: int) -> list[Frame]:
         return [Frame(*gt.render(c), c) for c in cams]
 
 
-def psnr(a, b) -> float:
-    return float(-10.0 * np.log10(np.mean((np.asarray(a, np.float64) - b) ** 2)))
+#: A held-out pixel is well sampled when a training view saw its surface within 60 degrees of the
+#: normal (``surface_sampling >= 0.5``): there one-pixel isotropic Gaussians tile the surface.
+WELL_SAMPLED = 0.5
 
 
-def quality(g, frames: list[Frame], covered_only: bool) -> tuple[float, float, float]:
-    """Mean PSNR (dB), depth L1 (cm) and expected-depth L1 (cm) over the frames; on covered pixels when ``covered_only``.
+def quality(g, frames: list[Frame], covered_only: bool, training: list[Frame] | None = None) -> tuple[float, ...]:
+    """Means over the frames of PSNR (dB), depth L1 (cm) and expected-depth L1 (cm) (:func:`view_quality`).
 
-    The rendered depth ``D = sum w z`` is what the loss fits (unnormalized, SplaTAM's); the expected
-    depth ``D / S`` (``S`` the silhouette) is the depth of the surface a pixel sees, which differs
-    from ``D`` by ``(1 - S) D / S`` where the map covers a pixel only partly.
+    With ``training``, also the share of covered pixels that are well sampled (%) and the PSNR and
+    depth L1 on those pixels alone.
     """
-    ps, ls, es = [], [], []
+    rows = []
     for f in frames:
-        out = render(g, f.camera)
-        rgb, depth, sil = (np.asarray(x, np.float64) for x in (out.rgb, out.depth, out.silhouette))
-        target = f.rgb / 255.0
-        valid = f.depth > 0
-        if covered_only:
-            covered = sil > 0.5
-            ps.append(psnr(rgb[covered], target[covered]) if covered.any() else float("nan"))
-            valid = valid & covered
-        else:
-            ps.append(psnr(rgb, target))
-        expected = depth / np.maximum(sil, 1e-12)
-        ls.append(100.0 * float(np.mean(np.abs(depth - f.depth)[valid])) if valid.any() else float("nan"))
-        es.append(100.0 * float(np.mean(np.abs(expected - f.depth)[valid])) if valid.any() else float("nan"))
-    return float(np.nanmean(ps)), float(np.nanmean(ls)), float(np.nanmean(es))
+        q = view_quality(g, f, covered_only=covered_only)
+        row = [q.psnr, 100.0 * q.depth_l1, 100.0 * q.expected_depth_l1]
+        if training is not None:
+            good = surface_sampling(f, training) >= WELL_SAMPLED
+            s = view_quality(g, f, covered_only=covered_only, where=good)
+            row += [100.0 * s.color_pixels / max(q.color_pixels, 1), s.psnr, 100.0 * s.depth_l1]
+        rows.append(row)
+    return tuple(float(x) for x in np.nanmean(np.asarray(rows, np.float64), axis=0))
 
 
 def w2_mean(g, scene, d_hat) -> float:
@@ -127,8 +123,8 @@ def main() -> None:
     config = load_config(MappingConfig, {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     print(f"# bench_mapping: {machine()}")
     print(f"# {config}")
-    print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | held-out D/S L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | held-out D/S L1 cm | well sampled % | well-sampled PSNR | well-sampled depth L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     ratios = []
     for name in args.scenes.split(","):
         scene = procedural(name)
@@ -147,9 +143,9 @@ def main() -> None:
                 if k in checkpoints:
                     g = fitted.gaussians
                     tp, tl, _ = quality(g, frames[:k], covered_only=False)
-                    hp, hl, he = quality(g, heldout, covered_only=True)
+                    hp, hl, he, share, sp, sl = quality(g, heldout, covered_only=True, training=frames[:k])
                     n = int(np.asarray(g.active_bool).sum())
-                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {he:.3f} | {n} | "
+                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {he:.3f} | {share:.1f} | {sp:.2f} | {sl:.3f} | {n} | "
                           f"{w2_mean(g, scene, d_hat):.4f} | {w2_mean(raw.gaussians, scene, d_hat):.4f} | {fit_s:.1f} | {peak_rss_mb():.0f} |", flush=True)
             if not args.no_ratio:
                 ratios.append((name, size, *iteration_ratio(fitted, args.repeats), int(np.asarray(fitted.gaussians.active_bool).sum())))

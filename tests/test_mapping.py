@@ -21,7 +21,11 @@ from raem_jax.mapping import (
     fit,
     fit_views,
     fitting,
+    surface_normals,
+    surface_points,
+    surface_sampling,
     unproject,
+    view_quality,
     view_terms,
     window_value_and_grad,
     window_views,
@@ -465,3 +469,111 @@ def test_config_from_toml_is_strict():
     defaults = MappingConfig()
     assert (defaults.iterations, defaults.depth_weight, defaults.lr_logit_opacities, defaults.lr_log_scales) == (60, 0.5, 0.05, 1e-3)
     assert (defaults.silhouette_threshold, defaults.depth_error_factor, defaults.min_opacity, defaults.adam_eps) == (0.5, 50.0, 0.005, 1e-15)
+
+
+# ----------------------------------------------------------------------------- quality and surface sampling
+
+
+def _plane_frame(eye, size=64, plane_z=3.0, fov_deg=60.0, rgb=128) -> Frame:
+    """A view of the plane z = plane_z (world), its z-depth from the exact ray-plane intersection."""
+    cam = look_at(eye, [0.0, 0.0, plane_z], up=[0.0, -1.0, 0.0], width=size, height=size, fov_deg=fov_deg)
+    origins, dirs = (np.asarray(x, np.float64) for x in cam.pixel_rays(normalize=False))
+    depth = (plane_z - origins[..., 2]) / dirs[..., 2]  # the ray parameter of a unit-z direction is z-depth
+    return Frame(np.full((size, size, 3), rgb, np.uint8), np.where(depth > 0, depth, 0.0).astype(np.float32), cam)
+
+
+def _plane_cosine(frame: Frame, training, visible=None) -> np.ndarray:
+    """The reference: max over the training views whose image holds the point of |z - c_z| / |x - c| (normal +z)."""
+    points = np.asarray(frame.camera.pixel_rays(normalize=False)[0], np.float64) + (
+        np.asarray(frame.camera.pixel_rays(normalize=False)[1], np.float64) * np.asarray(frame.depth, np.float64)[..., None]
+    )
+    best = np.zeros(frame.depth.shape)
+    for k, t in enumerate(training):
+        uv, z = (np.asarray(x, np.float64) for x in t.camera.project(jnp.asarray(points)))
+        u, v = np.floor(uv[..., 0]).astype(int), np.floor(uv[..., 1]).astype(int)
+        inside = (z > 0) & (u >= 0) & (u < t.camera.width) & (v >= 0) & (v < t.camera.height)
+        if visible is not None:
+            inside &= visible[k][np.clip(v, 0, t.camera.height - 1), np.clip(u, 0, t.camera.width - 1)]
+        ray = points - np.asarray(t.camera.position, np.float64)
+        cos = np.abs(ray[..., 2]) / np.linalg.norm(ray, axis=-1)
+        best = np.where(inside, np.maximum(best, cos), best)
+    return best
+
+
+def test_surface_points_project_to_their_pixel_centers_at_their_depth():
+    frame = _plane_frame([0.4, -0.2, 0.3], size=32)
+    points = surface_points(frame)
+    uv, z = (np.asarray(x) for x in frame.camera.project(jnp.asarray(points)))
+    v, u = np.mgrid[0:32, 0:32]
+    np.testing.assert_allclose(uv, np.stack([u + 0.5, v + 0.5], -1), atol=1e-4)
+    np.testing.assert_allclose(z, frame.depth, rtol=1e-5)
+    np.testing.assert_allclose(points[..., 2], 3.0, atol=1e-5)
+
+
+def test_normals_at_a_depth_edge_keep_their_own_surface():
+    """Two fronto-parallel planes (3 m left, 2 m right): +-z everywhere, the edge columns included."""
+    cam = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 3.0], up=[0.0, -1.0, 0.0], width=32, height=32, fov_deg=60.0)
+    depth = np.full((32, 32), 3.0, np.float32)
+    depth[:, 16:] = 2.0
+    depth[0, 0] = 0.0  # a pixel without depth: no point, no normal
+    n = surface_normals(Frame(np.zeros((32, 32, 3), np.uint8), depth, cam))
+    assert np.isnan(n[0, 0]).all()
+    ok = ~np.isnan(n[..., 0])
+    assert ok.sum() == 32 * 32 - 1
+    np.testing.assert_allclose(np.abs(n[ok][:, 2]), 1.0, atol=1e-6)
+
+
+def test_surface_sampling_of_a_plane_is_the_most_frontal_view_cosine():
+    held = _plane_frame([0.5, 0.3, 0.2])
+    training = [_plane_frame([0.0, 0.0, 0.0]), _plane_frame([-2.5, 0.0, 1.5]), _plane_frame([0.0, 2.8, 2.2])]
+    got = surface_sampling(held, training)
+    want = _plane_cosine(held, training)
+    assert (want == 0).any() and (want > 0.9).any() and ((want > 0) & (want < 0.6)).any()  # unseen, frontal and grazing pixels
+    # pixels whose point lands within half a pixel of a training view's border may round either way
+    assert np.mean(np.abs(got - want) < 2e-5) > 0.995  # float32 depth and rays in the reference
+    # each view alone, and the views as a set (the max)
+    singles = [surface_sampling(held, [t]) for t in training]
+    np.testing.assert_array_equal(got, np.maximum.reduce(singles))
+
+
+def test_surface_sampling_respects_occlusion_and_depth_agreement():
+    held = _plane_frame([0.3, 0.1, 0.4])
+    front = _plane_frame([0.0, 0.0, 0.0])
+    depth = front.depth.copy()
+    plate = np.zeros(depth.shape, bool)
+    plate[16:40, 20:48] = True
+    depth[plate] = 1.5  # a plate 1.5 m ahead hides that part of the plane from this view
+    occluded = Frame(front.rgb, depth, front.camera)
+    got = surface_sampling(held, [occluded])
+    want = _plane_cosine(held, [occluded], visible=[~plate])
+    assert (want == 0).sum() > (_plane_cosine(held, [front]) == 0).sum() + 300
+    assert np.mean(np.abs(got - want) < 2e-5) > 0.995  # float32 depth and rays in the reference
+    # a training depth 10 cm off everywhere saw none of these points (default tolerance 1 cm + 2 % of z)
+    shifted = Frame(front.rgb, front.depth + np.float32(0.1 + 0.02 * 3.0), front.camera)
+    assert not surface_sampling(held, [shifted]).any()
+    assert surface_sampling(held, [shifted], atol=0.2).max() > 0.9
+
+
+def test_view_quality_against_numpy():
+    g = _wall(sigma=0.06, dtype=jnp.float32)
+    cam = _camera([0.1, 0.0, 0.0], 24, fov_deg=30.0)
+    out = render(g, cam)
+    rgb, depth, sil = (np.asarray(x, np.float64) for x in (out.rgb, out.depth, out.silhouette))
+    rgb8 = np.clip(np.round(rgb * 255.0 + 3.0), 0, 255).astype(np.uint8)
+    observed = np.where(sil > 0.7, depth + 0.01, 0.0).astype(np.float32)
+    frame = Frame(rgb8, observed, cam)
+    where = np.zeros((24, 24), bool)
+    where[:, :12] = True
+    for covered_only, sel in ((False, np.ones((24, 24), bool)), (True, sil > 0.5)):
+        for mask in (None, where):
+            s = sel if mask is None else sel & mask
+            valid = s & (observed > 0)
+            q = view_quality(g, frame, covered_only=covered_only, where=mask)
+            assert (q.color_pixels, q.depth_pixels) == (s.sum(), valid.sum())
+            np.testing.assert_allclose(q.psnr, -10 * np.log10(np.mean((rgb[s] - rgb8[s] / 255.0) ** 2)), rtol=1e-5)
+            np.testing.assert_allclose(q.depth_l1, np.mean(np.abs(depth - observed)[valid]), rtol=1e-4)
+            np.testing.assert_allclose(q.expected_depth_l1, np.mean(np.abs(depth / np.maximum(sil, 1e-12) - observed)[valid]), rtol=1e-4)
+    empty = view_quality(g, frame, where=np.zeros((24, 24), bool))
+    assert empty.color_pixels == empty.depth_pixels == 0 and np.isnan(empty.psnr) and np.isnan(empty.depth_l1)
+    with pytest.raises(ValueError, match="where must have the frame's shape"):
+        view_quality(g, frame, where=np.ones((3, 3), bool))

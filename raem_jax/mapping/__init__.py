@@ -3,13 +3,16 @@
 - :mod:`~raem_jax.mapping.initialize`: new Gaussians from an RGB-D view (:func:`unproject`) and the
   pixels a new view adds them at (:func:`densify_mask`);
 - :mod:`~raem_jax.mapping.fitting`: the window loss and the optimistix/Adam fit (:func:`fit`);
-- :mod:`~raem_jax.mapping.mapper`: :class:`Mapper`, one view at a time, saved and restored whole.
+- :mod:`~raem_jax.mapping.mapper`: :class:`Mapper`, one view at a time, saved and restored whole;
+- :mod:`~raem_jax.mapping.quality`: a fitted map against a view (:func:`view_quality`) and how
+  frontally the training views saw each pixel's surface (:func:`surface_sampling`).
 """
 
 from .config import MappingConfig
 from .fitting import Evaluation, FitResult, View, WindowLoss, fit, make_solver, view_terms, window_value_and_grad, window_views
 from .initialize import densify_mask, unproject
 from .mapper import Mapper, MappingError, MappingStep, fit_views
+from .quality import ViewQuality, surface_normals, surface_points, surface_sampling, view_quality
 
 __all__ = [
     "Evaluation",
@@ -19,12 +22,17 @@ __all__ = [
     "MappingError",
     "MappingStep",
     "View",
+    "ViewQuality",
     "WindowLoss",
     "densify_mask",
     "fit",
     "fit_views",
     "make_solver",
+    "surface_normals",
+    "surface_points",
+    "surface_sampling",
     "unproject",
+    "view_quality",
     "view_terms",
     "window_value_and_grad",
     "window_views",
