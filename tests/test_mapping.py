@@ -552,6 +552,8 @@ def test_surface_sampling_respects_occlusion_and_depth_agreement():
     shifted = Frame(front.rgb, front.depth + np.float32(0.1 + 0.02 * 3.0), front.camera)
     assert not surface_sampling(held, [shifted]).any()
     assert surface_sampling(held, [shifted], atol=0.2).max() > 0.9
+    with pytest.raises(ValueError, match="atol"):
+        surface_sampling(held, [front], atol=-0.01)
 
 
 def test_view_quality_against_numpy():

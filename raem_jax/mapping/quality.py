@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 from jaxtyping import Bool, Float
 
+from .._checks import check_number
 from ..frames import FrameLike
 from ..gaussians import Gaussians
 from ..render import render
@@ -118,7 +119,8 @@ def _one_sided(points: np.ndarray, z: np.ndarray, axis: int) -> np.ndarray:
 def surface_normals(frame: FrameLike) -> Float[np.ndarray, "h w 3"]:
     """Unit normal of the surface each pixel sees, from its neighbours' points (NaN where undefined)."""
     points = surface_points(frame)
-    z = np.where(frame.depth > 0, np.asarray(frame.depth, np.float64), np.nan)
+    depth = np.asarray(frame.depth, np.float64)
+    z = np.where(depth > 0, depth, np.nan)
     n = np.cross(_one_sided(points, z, 1), _one_sided(points, z, 0))
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore"):
@@ -168,9 +170,11 @@ def surface_sampling(
     An (h, w) float64 array in [0, 1]; 0 where no training view saw the point, where the pixel has
     no depth, or where its normal is undefined (no valid neighbour on an axis).
     """
+    for name, value in (("atol", atol), ("rtol", rtol)):
+        check_number("surface_sampling", name, value, lo=0.0)
     points = surface_points(frame)
     normals = surface_normals(frame)
-    best = np.zeros(frame.depth.shape)
+    best = np.zeros(points.shape[:2])
     known = ~np.isnan(points[..., 0]) & ~np.isnan(normals[..., 0])
     points, normals = np.nan_to_num(points), np.nan_to_num(normals)
     for view in training:
