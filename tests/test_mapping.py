@@ -484,9 +484,8 @@ def _plane_frame(eye, size=64, plane_z=3.0, fov_deg=60.0, rgb=128) -> Frame:
 
 def _plane_cosine(frame: Frame, training, visible=None) -> np.ndarray:
     """The reference: max over the training views whose image holds the point of |z - c_z| / |x - c| (normal +z)."""
-    points = np.asarray(frame.camera.pixel_rays(normalize=False)[0], np.float64) + (
-        np.asarray(frame.camera.pixel_rays(normalize=False)[1], np.float64) * np.asarray(frame.depth, np.float64)[..., None]
-    )
+    origins, dirs = (np.asarray(x, np.float64) for x in frame.camera.pixel_rays(normalize=False))
+    points = origins + dirs * np.asarray(frame.depth, np.float64)[..., None]
     best = np.zeros(frame.depth.shape)
     for k, t in enumerate(training):
         uv, z = (np.asarray(x, np.float64) for x in t.camera.project(jnp.asarray(points)))

@@ -10,7 +10,7 @@
 
 from .config import MappingConfig
 from .fitting import Evaluation, FitResult, View, WindowLoss, fit, make_solver, view_terms, window_value_and_grad, window_views
-from .initialize import densify_mask, unproject
+from .initialize import back_project, densify_mask, unproject
 from .mapper import Mapper, MappingError, MappingStep, fit_views
 from .quality import ViewQuality, surface_normals, surface_points, surface_sampling, view_quality
 
@@ -24,6 +24,7 @@ __all__ = [
     "View",
     "ViewQuality",
     "WindowLoss",
+    "back_project",
     "densify_mask",
     "fit",
     "fit_views",

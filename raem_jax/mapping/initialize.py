@@ -15,7 +15,17 @@ from jaxtyping import Bool, Float, UInt8
 from ..camera import Camera
 from ..gaussians import Gaussians
 
-__all__ = ["densify_mask", "unproject"]
+__all__ = ["back_project", "densify_mask", "unproject"]
+
+
+def back_project(camera: Camera, u, v, z) -> Float[np.ndarray, "... 3"]:
+    """World points (float64) of pixel indices ``(u, v)`` at z-depth ``z``: SPEC 5's
+    ``x = (u + 0.5 - cx) z / fx``, ``y = (v + 0.5 - cy) z / fy`` in the camera frame, moved to the world."""
+    u, v, z = (np.asarray(a, dtype=np.float64) for a in (u, v, z))
+    fx, fy, cx, cy = (float(np.asarray(x)) for x in (camera.fx, camera.fy, camera.cx, camera.cy))
+    pc = np.stack([(u + 0.5 - cx) * z / fx, (v + 0.5 - cy) * z / fy, z], -1)
+    c2w = np.asarray(camera.c2w, dtype=np.float64)
+    return pc @ c2w[:3, :3].T + c2w[:3, 3]
 
 
 def unproject(
@@ -61,11 +71,8 @@ def unproject(
     if mask is not None:
         ok &= np.asarray(mask, dtype=bool)[vv, uu]
     uu, vv, z = uu[ok], vv[ok], z[ok]
-    fx, fy, cx, cy = (float(np.asarray(x)) for x in (camera.fx, camera.fy, camera.cx, camera.cy))
-    pc = np.stack([(uu + 0.5 - cx) * z / fx, (vv + 0.5 - cy) * z / fy, z], -1)
-    c2w = np.asarray(camera.c2w, dtype=np.float64)
-    means = pc @ c2w[:3, :3].T + c2w[:3, 3]
-    sigmas = stride * z / (0.5 * (fx + fy))
+    means = back_project(camera, uu, vv, z)
+    sigmas = stride * z / (0.5 * (float(np.asarray(camera.fx)) + float(np.asarray(camera.fy))))
     return Gaussians.create(means, sigmas, None, color[vv, uu], capacity=capacity, dtype=dtype)
 
 

@@ -24,6 +24,7 @@ from .._checks import check_number
 from ..frames import FrameLike
 from ..gaussians import Gaussians
 from ..render import render
+from .initialize import back_project
 
 __all__ = ["ViewQuality", "surface_normals", "surface_points", "surface_sampling", "view_quality"]
 
@@ -76,8 +77,7 @@ def view_quality(
     observed = np.asarray(frame.depth, np.float64)
     valid = select & (observed > 0)
     target = np.asarray(frame.rgb, np.float64) / 255.0
-    mse = np.mean((rgb[select] - target[select]) ** 2) if select.any() else np.nan
-    psnr = float(-10.0 * np.log10(mse)) if select.any() else float("nan")
+    psnr = float(-10.0 * np.log10(np.mean((rgb[select] - target[select]) ** 2))) if select.any() else float("nan")
     expected = depth / np.maximum(sil, 1e-12)
     l1 = float(np.mean(np.abs(depth - observed)[valid])) if valid.any() else float("nan")
     l1_expected = float(np.mean(np.abs(expected - observed)[valid])) if valid.any() else float("nan")
@@ -91,16 +91,10 @@ def _pose(camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 def surface_points(frame: FrameLike) -> Float[np.ndarray, "h w 3"]:
-    """World point each pixel sees (SPEC 5's back-projection of pixel (u, v) at its depth), float64; NaN where depth is 0."""
-    cam = frame.camera
+    """World point each pixel sees (:func:`back_project` of every pixel at its depth), float64; NaN where depth is 0."""
     z = np.asarray(frame.depth, np.float64)
-    h, w = z.shape
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5, indexing="xy")
-    fx, fy, cx, cy = (float(x) for x in (cam.fx, cam.fy, cam.cx, cam.cy))
-    local = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1)
-    rot, t = _pose(cam)
-    world = (local - t) @ rot  # R^T (p - t), row form
-    return np.where((z > 0)[..., None], world, np.nan)
+    v, u = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
+    return np.where((z > 0)[..., None], back_project(frame.camera, u, v, z), np.nan)
 
 
 def _one_sided(points: np.ndarray, z: np.ndarray, axis: int) -> np.ndarray:
