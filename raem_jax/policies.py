@@ -4,7 +4,7 @@ A policy is one small registered object (:class:`Policy`, modeled on gsplat's st
 signature: :meth:`Policy.radii` says where its mask M(p) reaches (``None``: unmasked) and
 :meth:`Policy.score` scores the candidates. Adding a policy is one subclass and one
 :func:`register_policy` call. :func:`select` scores every candidate camera with the named (or
-given) policy and returns a :class:`Selection` ``(index, scores, mask_size, fell_back)``:
+given) policy and returns a :class:`Selection` ``(index, scores, mask_size, fallback)``:
 
 =====================  =========================================================================
 ``fisherrf``           EIG over all Gaussians (:func:`raem_jax.fisher.eig_scores`)
@@ -14,13 +14,15 @@ given) policy and returns a :class:`Selection` ``(index, scores, mask_size, fell
 ``ray_entropy``        sum over pixels of ``-sum_k w^_k log w^_k``, ``w^ = w / sum w``
 ``raem_ray_entropy``   the same with only the masked Gaussians' weights, renormalized among them
 ``random``             uniform random scores (``key``)
+``oracle``             a diagnostic: the lowest true W2 among a subset of candidates (:class:`Oracle`)
 =====================  =========================================================================
 
 Masks are built by :mod:`raem_jax.risk` over obstacle Gaussians only (active, above
 ``floor_height + floor_margin`` when a floor height is given, opacity >= ``min_opacity``).
 ``mask_size`` is the number of Gaussians the score is restricted to: |M(p)| for the masked
-policies (0 when the mask is empty; the policy then falls back to its unmasked score and sets
-``fell_back``), the number of active Gaussians for the unmasked ones. Ties in the best score go to
+policies, the number of active Gaussians for the unmasked ones. A masked policy falls back to its
+unmasked score when the mask is empty or when no candidate sees it (every masked score at the
+noise floor, where argmax would pick candidate 0 for no reason); ``fallback`` says which. Ties in the best score go to
 the lowest index. Every score is computed for all candidates in fixed-size jit-compiled chunks.
 """
 
@@ -28,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
@@ -44,10 +46,15 @@ from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, pro
 
 __all__ = [
     "POLICIES",
+    "EMPTY_MASK",
+    "ENTROPY_NOISE",
+    "GroundTruth",
+    "Oracle",
     "Policy",
     "PolicyConfig",
     "Selection",
     "TrainState",
+    "UNSEEN_MASK",
     "get_policy",
     "policy_mask",
     "policy_names",
@@ -75,6 +82,7 @@ class PolicyConfig:
     depth_weight: float = 0.0  # adds depth_weight (dD/dw)^2 to every Fisher diagonal
     scale: float = 1.0  # score candidates at this fraction of their resolution
     chunk: int = fisher.DEFAULT_CHUNK  # views per compiled chunk
+    oracle_subset: int = 16  # candidates the oracle diagnostic captures and fits per step
 
     def __post_init__(self):
         fn = "PolicyConfig"
@@ -86,22 +94,56 @@ class PolicyConfig:
         if self.floor_height is not None:
             check_number(fn, "floor_height", self.floor_height)
         check_positive_int(fn, "chunk", self.chunk)
+        check_positive_int(fn, "oracle_subset", self.oracle_subset)
+
+
+class GroundTruth(NamedTuple):
+    """What the ``oracle`` diagnostic knows beyond any policy: the path, and the true W2 a candidate gives.
+
+    ``true_w2(indices)`` captures each listed candidate, fits it on a copy of the current map and
+    returns the mean W2 (m) of the resulting risk estimate against the ground truth, one per index.
+    The experiment supplies it (:mod:`raem_jax.experiment`); a policy never sees it.
+    """
+
+    path: Waypoints
+    true_w2: Callable[[Sequence[int]], Float[np.ndarray, " s"]]
 
 
 class TrainState(NamedTuple):
-    """What the policies know of training: H_train on the current map and the captured views."""
+    """What the policies know of training: H_train on the current map and the captured views.
+
+    ``ground_truth`` is given to the ``oracle`` diagnostic only (:class:`GroundTruth`).
+    """
 
     h_train: Gaussians | None
     cameras: Camera | None
+    ground_truth: GroundTruth | None = None
+
+
+#: Why a masked policy scored with its unmasked score instead (:attr:`Selection.fallback`).
+EMPTY_MASK, UNSEEN_MASK = "empty mask", "unseen mask"
 
 
 class Selection(NamedTuple):
-    """The chosen candidate, every candidate's score, the mask size and whether it fell back."""
+    """The chosen candidate, every candidate's score, the mask size and why it fell back (if it did).
+
+    ``fallback`` is None when the policy's own score chose; :data:`EMPTY_MASK` when M(p) held no
+    Gaussian; :data:`UNSEEN_MASK` when no candidate sees M(p) (every masked score at the policy's
+    noise floor, :meth:`Policy.seen`), where argmax would return candidate 0, an arbitrary view.
+    ``mask_seen`` counts the candidates whose masked score rose above that floor (None for an
+    unmasked policy or an empty mask).
+    """
 
     index: int
     scores: Float[Array, " c"]
     mask_size: int
-    fell_back: bool
+    fallback: str | None
+    mask_seen: int | None = None
+
+    @property
+    def fell_back(self) -> bool:
+        """Whether the unmasked score chose (an empty mask or a mask no candidate sees)."""
+        return self.fallback is not None
 
 
 def train_state(
@@ -181,6 +223,10 @@ def ray_entropy_scores(
 
 
 # ---------------------------------------------------------------------------------- policies
+#: Ulps per pixel below which a masked ray-entropy score counts as rounding noise (:meth:`Policy.seen`).
+ENTROPY_NOISE = 64
+
+
 class Policy:
     """A next-best-view policy: where its mask reaches and how it scores candidates.
 
@@ -191,6 +237,8 @@ class Policy:
 
     #: The name :func:`select` knows the policy by.
     name: str = ""
+    #: True for a diagnostic that reads the ground truth (the ``oracle``), reported apart from the policies.
+    diagnostic: bool = False
 
     def radii(self, gaussians: Gaussians, path, obstacles, config: PolicyConfig):
         """Masking radius per waypoint (K,) or a scalar for M(p); ``None`` for an unmasked policy."""
@@ -199,6 +247,14 @@ class Policy:
     def score(self, gaussians: Gaussians, cameras: Camera, state: TrainState | None, key, mask, config: PolicyConfig):
         """Scores (C,) of the stacked candidate ``cameras``; ``mask`` is M(p), or None (unmasked)."""
         raise NotImplementedError
+
+    def seen(self, scores: Float[Array, " c"], cameras: Camera, config: PolicyConfig) -> Bool[np.ndarray, " c"]:
+        """Which candidates' masked scores rise above the noise floor: the views that see M(p).
+
+        A masked EIG is a sum of non-negative terms, exactly 0 for a view that renders no masked
+        Gaussian: the floor is 0.
+        """
+        return np.asarray(scores) > 0.0
 
     @property
     def masked(self) -> bool:
@@ -229,6 +285,14 @@ class _RayEntropy(Policy):
 
     def score(self, gaussians, cameras, state, key, mask, config):
         return ray_entropy_scores(gaussians, cameras, mask=mask, scale=config.scale, chunk=config.chunk)
+
+    def seen(self, scores, cameras, config):
+        """Above rounding: a pixel seeing one masked Gaussian alone has entropy 0 up to a few ulps, so
+        the floor is ``ENTROPY_NOISE`` ulps of the score's dtype per scored pixel (0.03 nats over a
+        64 x 64 float32 view; two masked Gaussians sharing one pixel give up to log 2 = 0.69)."""
+        scores = np.asarray(scores)
+        pixels = round(cameras.width * config.scale) * round(cameras.height * config.scale)
+        return scores > ENTROPY_NOISE * np.finfo(scores.dtype).eps * pixels
 
 
 def _avar_radii(gaussians, path, obstacles, config, *, expected: bool = False):
@@ -301,6 +365,39 @@ class Random(Policy):
         return jax.random.uniform(key, (cameras.batch_shape[0],), dtype=gaussians.dtype)
 
 
+class Oracle(Policy):
+    """The headroom diagnostic, never a method: the candidate whose capture and fit give the lowest true W2.
+
+    It tries ``config.oracle_subset`` candidates of the step: FisherRF's own pick and RaEM-FisherRF's
+    (with the config's radius), then candidates drawn uniformly without replacement with ``key``,
+    each captured and fitted on a copy of the map (:class:`GroundTruth`). Its score is ``-W2`` on
+    that subset and ``-inf`` elsewhere, so :func:`select` keeps the subset's lowest W2. It bounds
+    what a policy can gain from the step's candidates; it is reported apart from the policies.
+    """
+
+    name = "oracle"
+    #: A diagnostic with access to the ground truth, not a policy a robot could run.
+    diagnostic = True
+
+    def score(self, gaussians, cameras, state, key, mask, config):
+        gt = None if state is None else state.ground_truth
+        if gt is None:
+            raise ValueError("select: the oracle diagnostic needs the ground truth (TrainState.ground_truth); run it in an experiment")
+        if key is None:
+            raise ValueError("select: the oracle diagnostic needs a PRNG key (its random subset)")
+        c = cameras.batch_shape[0]
+        own = [select(p, gaussians, gt.path, cameras, state, key, config=config).index for p in ("fisherrf", "raem_fisherrf")]
+        subset = list(dict.fromkeys(own))
+        rest = np.setdiff1d(np.arange(c), subset)
+        extra = max(0, min(config.oracle_subset, c) - len(subset))
+        order = np.asarray(jax.random.permutation(key, len(rest)))
+        subset += sorted(int(i) for i in rest[order[:extra]])
+        w2 = np.asarray(gt.true_w2(subset), np.float64)
+        scores = np.full(c, -np.inf)
+        scores[subset] = -w2
+        return jnp.asarray(scores, gaussians.dtype)
+
+
 _REGISTRY: dict[str, Policy] = {}
 
 
@@ -332,7 +429,7 @@ def get_policy(policy: str | Policy) -> Policy:
 
 #: Names of the built-in policies (a snapshot; :func:`policy_names` includes later registrations).
 POLICIES: tuple[str, ...] = ()
-for _policy in (FisherRF(), RaEMFisherRF(), UniformRadius(), ExpectedDistance(), RayEntropy(), RaEMRayEntropy(), Random()):
+for _policy in (FisherRF(), RaEMFisherRF(), UniformRadius(), ExpectedDistance(), RayEntropy(), RaEMRayEntropy(), Random(), Oracle()):
     register_policy(_policy)
 del _policy
 
@@ -374,10 +471,12 @@ def select(
         config: the policies' parameters (:class:`PolicyConfig`).
 
     Returns:
-        ``Selection(index, scores, mask_size, fell_back)``: the best candidate (ties to the lowest
+        ``Selection(index, scores, mask_size, fallback, mask_seen)``: the best candidate (ties to the lowest
         index), every candidate's score (C,), the number of Gaussians the score is restricted to
-        (|M(p)|, or every active one for an unmasked policy) and whether an empty RaEM mask made
-        the policy fall back to its unmasked score (``mask_size`` is then 0).
+        (|M(p)|, or every active one for an unmasked policy) and, when the policy fell back to its
+        unmasked score, why: :data:`EMPTY_MASK` (``mask_size`` is then 0) or :data:`UNSEEN_MASK`
+        (no candidate's masked score rose above the noise floor); ``scores`` are then the unmasked ones.
+        ``mask_seen``: how many candidates see M(p) (None for an unmasked policy or an empty mask).
     """
     policy = get_policy(name)
     if not isinstance(gaussians, Gaussians):
@@ -385,12 +484,16 @@ def select(
     cams = fisher.as_stacked("select", candidates)
 
     mask = policy_mask(policy, gaussians, path, config)
-    fell_back = False
+    fallback, seen = None, None
     if mask is None:
         mask_size = int(gaussians.num_active)
     else:
         mask_size = int(np.asarray(mask).sum())
         if mask_size == 0:
-            mask, fell_back = None, True
+            mask, fallback = None, EMPTY_MASK
     scores = policy.score(gaussians, cams, state, key, mask, config)
-    return Selection(int(jnp.argmax(scores)), scores, mask_size, fell_back)
+    if mask is not None:
+        seen = int(policy.seen(scores, cams, config).sum())
+        if seen == 0:
+            scores, fallback = policy.score(gaussians, cams, state, key, None, config), UNSEEN_MASK
+    return Selection(int(jnp.argmax(scores)), scores, mask_size, fallback, seen)

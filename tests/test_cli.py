@@ -144,6 +144,8 @@ def test_progress_bar_on_a_terminal():
         (["run", "{quick}", "--set", "capture.width=abc"], "capture.width: expected an integer"),
         (["run", "{quick}", "--set", "policy.name=fisher"], "unknown policy 'fisher'"),
         (["run", "{quick}", "--set", "nokey"], "expected key=value"),
+        (["run", "{quick}", "--set", "protocol.stage2_aim=sideways"], "stage2_aim must be one of"),
+        (["run", "{quick}", "--set", "policy.oracle_subset=-2"], "oracle_subset"),
         (["run", "{quick}", "--out", "{file}"], "not a directory"),
         (["run", "{quick}", "--out", "{tmp}/o", "--stage1-from", "{tmp}/nothing"], "not a run directory"),
         (["risk", "{tmp}/missing.ply", "--path", "{tmp}/nopath.csv"], "path file not found"),

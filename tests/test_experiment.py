@@ -277,6 +277,10 @@ def test_shipped_configs_load():
         ({"scene": {"up": "y"}}, "apply to a mesh only"),
         ({"evaluation": {"sigma_hat": -1.0}}, "sigma_hat"),
         ({"seed": -1}, "seed must be >= 0"),
+        ({"protocol": {"stage2_aim": "sideways"}}, "stage2_aim must be one of 'random', 'anchor'"),
+        ({"protocol": {"stage1_aim": "path"}}, "stage1_aim must be one of"),
+        ({"protocol": {"pitch_deg": [10.0, -30.0]}}, "pitch_deg must satisfy"),
+        ({"policy": {"oracle_subset": 0}}, "oracle_subset"),
     ],
 )
 def test_config_errors_name_the_problem(table, match):
@@ -335,3 +339,34 @@ def test_mesh_scene_paths_are_relative_to_the_config_file(tmp_path):
     with pytest.raises(ValueError, match="scene.mesh: file not found"):
         run_experiment(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def test_oracle_keeps_the_fit_of_its_lowest_w2(tmp_path):
+    """The oracle's stage-2 step: each tried candidate's W2 is what capturing and fitting it on the
+    stage-1 map gives (redone here from the saved stage 1 with a fresh mapper), the choice is the
+    lowest, and the step's own evaluation is that of the kept fit."""
+    from raem_jax import Frame
+    from raem_jax.experiment import rundir
+    from raem_jax.frames import camera_from_dict
+    from raem_jax.groundtruth import RGBDRenderer
+    from raem_jax.mapping import Mapper
+
+    out = tmp_path / "oracle"
+    config = load_experiment_config(QUICK, [*SMALL, "policy.name=oracle", "policy.oracle_subset=2"])
+    run_experiment(config, out)
+    steps, m = _read(out)
+    s = steps[-1]
+    tried = {int(k): v for k, v in s["oracle_w2"].items()}
+    assert s["policy"] == "oracle" and m["stage1_policy"] == "fisherrf" and len(tried) == 2
+    assert s["choice"] == min(tried, key=tried.get) and s["w2_mean"] == tried[s["choice"]] == m["w2_mean"]
+    assert all(np.isneginf(float(x)) for i, x in enumerate(s["scores"]) if i not in tried)
+    scene = protocol.build_scene(config)
+    ev = evaluation.Evaluator(config, scene, config.policy.policy_config(scene.floor_height))
+    other = next(i for i in sorted(tried) if i != s["choice"])
+    with RGBDRenderer(scene) as gt:
+        for i in (s["choice"], other):
+            cam = camera_from_dict({**s["chosen_poses"][0], "w2c": s["candidates"]["w2c"][i]})
+            mapper = Mapper.restore(rundir.state_path(out, None))
+            rgb, depth = gt.render(cam)
+            mapper.add_frame(Frame(rgb, depth, cam))
+            assert ev(mapper.gaussians, mapper.frames)["w2_mean"] == tried[i]

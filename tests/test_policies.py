@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import norm
 
 from helpers import dense_entropy
-from raem_jax import fisher, policies
+from raem_jax import Gaussians, fisher, policies
 from raem_jax.policies import POLICIES, PolicyConfig, Selection, TrainState
 from test_fisher import _scene, _shifted
 
@@ -75,18 +75,19 @@ def test_each_policy_by_name(setup):
     g, cands, state, path = setup
     key = jax.random.PRNGKey(0)
     unmasked_eig = fisher.eig_scores(g, cands, state.h_train, chunk=2)
+    truth = policies.GroundTruth(path, lambda idx: np.asarray([0.1 * (i + 1) for i in idx]))
     for name in POLICIES:
-        sel = policies.select(name, g, path, cands, state, key, config=CONFIG)
+        sel = policies.select(name, g, path, cands, state._replace(ground_truth=truth), key, config=CONFIG)
         assert isinstance(sel, Selection)
-        index, scores, mask_size, fell_back = sel
-        assert scores.shape == (3,) and bool(jnp.all(jnp.isfinite(scores)))
+        index, scores, mask_size, fallback, seen = sel
+        assert scores.shape == (3,) and bool(jnp.all(jnp.isfinite(scores)) or name == "oracle")
         assert index == int(np.argmax(np.asarray(scores))) and isinstance(index, int)
-        assert fell_back is False
+        assert fallback is None and sel.fell_back is False
         mask = policies.policy_mask(name, g, path, CONFIG)
         if mask is None:
-            assert mask_size == 30  # every active Gaussian
+            assert mask_size == 30 and seen is None  # every active Gaussian
         else:
-            assert mask_size == int(mask.sum()) > 0
+            assert mask_size == int(mask.sum()) > 0 and seen == int(np.sum(np.asarray(scores) > 0)) > 0
         if name == "fisherrf":
             np.testing.assert_allclose(scores, unmasked_eig, rtol=1e-12)
         elif name in ("raem_fisherrf", "uniform_radius", "expected_distance"):
@@ -107,7 +108,7 @@ def test_empty_mask_falls_back_to_the_unmasked_score(setup):
         assert int(policies.policy_mask(masked, g, far, CONFIG).sum()) == 0
         sel = policies.select(masked, g, far, cands, state, None, config=CONFIG)
         ref = policies.select(plain, g, far, cands, state, None, config=CONFIG)
-        assert sel.fell_back is True and sel.mask_size == 0
+        assert sel.fallback == policies.EMPTY_MASK and sel.mask_size == 0 and sel.mask_seen is None
         np.testing.assert_allclose(sel.scores, ref.scores, rtol=1e-12)
         assert sel.index == ref.index
 
@@ -127,3 +128,66 @@ def test_random_policy_and_errors(setup):
         policies.select("raem_fisherrf", g, path, cands, None, None, config=CONFIG)
     with pytest.raises(ValueError, match="eps"):
         PolicyConfig(eps=1.5)
+
+
+def _with_pair(g, center):
+    """``g`` plus two small overlapping Gaussians at ``center`` (a masked pair that shares pixels)."""
+    extra = Gaussians.create(np.asarray(center) + [[0.0, 0.0, 0.0], [0.0, 0.03, 0.1]], 0.05, 0.9, [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return g.append(extra)
+
+
+@pytest.mark.parametrize("masked, plain", [("raem_fisherrf", "fisherrf"), ("raem_ray_entropy", "ray_entropy")])
+def test_a_mask_no_candidate_sees_falls_back(setup, masked, plain):
+    """Only the pair near the waypoint is masked. In view of the third candidate alone (its center
+    projects inside that image and 3.5 px outside the others'), the masked score picks it; behind
+    every camera, every masked score sits at the noise floor and the unmasked score chooses."""
+    g, cands, _, _ = setup
+    for center, want_seen in (((2.2, 0.0, 3.0), 1), ((2.2, 0.0, -3.0), 0)):
+        g2 = _with_pair(g, center)
+        path = np.asarray([np.asarray(center) + [0.05, 0.0, 0.0]])
+        mask = np.asarray(policies.policy_mask(masked, g2, path, CONFIG))
+        assert np.flatnonzero(mask).tolist() == [30, 31]  # the pair, after the 30 Gaussians of the scene
+        # the independent reference: which candidates the pair's centers project into
+        inside = []
+        for c in cands:
+            pc = np.asarray(g2.means)[mask] @ np.asarray(c.w2c)[:3, :3].T + np.asarray(c.w2c)[:3, 3]
+            u = float(c.fx) * pc[:, 0] / pc[:, 2] + float(c.cx)
+            inside.append(bool(np.any((pc[:, 2] > 0) & (u >= 0) & (u < c.width))))
+        assert sum(inside) == want_seen
+        state = policies.train_state(g2, [_shifted(0.0), _shifted(0.4, 0.2)], chunk=2)
+        sel = policies.select(masked, g2, path, cands, state, None, config=CONFIG)
+        ref = policies.select(plain, g2, path, cands, state, None, config=CONFIG)
+        assert sel.mask_size == 2 and sel.mask_seen == want_seen
+        if want_seen:
+            assert sel.fallback is None and sel.index == inside.index(True)
+        else:
+            assert sel.fallback == policies.UNSEEN_MASK
+            np.testing.assert_allclose(sel.scores, ref.scores, rtol=1e-12)
+            assert sel.index == ref.index
+
+
+def test_oracle_keeps_the_lowest_true_w2_of_its_subset(setup):
+    g, cands, state, path = setup
+    w2 = np.array([0.3, 0.1, 0.2])
+    asked = []
+
+    def true_w2(idx):
+        asked.append(list(idx))
+        return w2[list(idx)]
+
+    own = {policies.select(p, g, path, cands, state, None, config=CONFIG).index for p in ("fisherrf", "raem_fisherrf")}
+    st = state._replace(ground_truth=policies.GroundTruth(path, true_w2))
+    for subset in (1, 2, 3, 10):
+        asked.clear()
+        cfg = PolicyConfig(chunk=2, oracle_subset=subset)
+        sel = policies.select("oracle", g, path, cands, st, jax.random.PRNGKey(subset), config=cfg)
+        (tried,) = asked  # one call per step, each candidate at most once
+        assert own <= set(tried) and len(set(tried)) == len(tried) == max(len(own), min(subset, 3))
+        best = min(tried, key=lambda i: w2[i])
+        assert sel.index == best and float(sel.scores[best]) == pytest.approx(-w2[best])
+        assert all(np.isneginf(float(sel.scores[i])) for i in range(3) if i not in tried)
+    assert policies.get_policy("oracle").diagnostic and not policies.get_policy("fisherrf").diagnostic
+    with pytest.raises(ValueError, match="ground truth"):
+        policies.select("oracle", g, path, cands, state, jax.random.PRNGKey(0), config=CONFIG)
+    with pytest.raises(ValueError, match="oracle_subset"):
+        PolicyConfig(oracle_subset=0)

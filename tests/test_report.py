@@ -220,3 +220,31 @@ def test_cli_report(results, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["report", "--help"])
     assert e.value.code == 0
+
+
+def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
+    """Stage-2 gains and the oracle share by hand: two scene-seeds, fisherrf and raem against the oracle."""
+    from raem_jax.report import stage2_table
+
+    root = tmp_path / "s2"
+    # (scene, seed) -> W2 after stage 1 (shared), final per column
+    s1 = {("a", 0): 0.30, ("a", 1): 0.20}
+    final = {"fisherrf": [0.28, 0.21], "raem_fisherrf": [0.25, 0.18], "oracle": [0.20, 0.15]}
+    for col, values in final.items():
+        for ((scene, seed), first), v in zip(s1.items(), values):
+            d = _run(root, scene, col, seed, v)
+            m = json.loads((d / "metrics.json").read_text())
+            m.update(w2_mean_after_stage1=first, aim={"stage1": "random", "stage2": "random"},
+                     mask_unseen_steps=[7] if col == "raem_fisherrf" else [], floor_scored=[2] if col == "fisherrf" else [])
+            (d / "metrics.json").write_text(json.dumps(m))
+    rows = {r["column"]: r for r in stage2_table(collect_runs([root]))}
+    assert list(rows)[-1] == "oracle" and rows["oracle"]["diagnostic"] and not rows["fisherrf"]["diagnostic"]
+    oracle_gain = (0.30 - 0.20) + (0.20 - 0.15)
+    assert rows["fisherrf"]["oracle_share"] == pytest.approx(((0.30 - 0.28) + (0.20 - 0.21)) / oracle_gain)
+    assert rows["raem_fisherrf b1=0.2"]["oracle_share"] == pytest.approx(((0.30 - 0.25) + (0.20 - 0.18)) / oracle_gain)
+    assert rows["oracle"]["oracle_share"] == pytest.approx(1.0) and rows["fisherrf"]["oracle_pairs"] == 2
+    assert rows["fisherrf"]["gain"]["mean"] == pytest.approx(((0.30 - 0.28) + (0.20 - 0.21)) / 2)
+    assert rows["raem_fisherrf b1=0.2"]["unseen_steps"] == 2 and rows["fisherrf"]["floor_scored"] == 2
+    assert rows["fisherrf"]["aim"] == "random / random" and rows["fisherrf"]["stage2_steps"] == 4
+    report = write_report([root]).read_text()
+    assert "oracle (diagnostic ceiling)" in report and "| fisherrf | random / random |" in report

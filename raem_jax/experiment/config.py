@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from .. import config as _config
+from ..candidates import AIMS, PITCH_DEG
 from ..mapping import MappingConfig
 from ..policies import PolicyConfig, policy_names
 
@@ -47,7 +48,10 @@ FAMILY = {
     "ray_entropy": "ray_entropy",
     "raem_ray_entropy": "ray_entropy",
     "random": "random",
+    "oracle": "fisherrf",
 }
+
+
 
 
 def _positive(cls: str, **values) -> None:
@@ -110,7 +114,11 @@ class ProtocolConfig:
     Stage 1 samples candidates within ``stage1_radius`` of the path, stage 2 within
     ``stage2_radius`` of the explored map's center (the mean of the active obstacle Gaussians).
     ``coverage_radius``: the obstacle surface within this distance of the path is what the
-    coverage per step counts.
+    coverage per step counts. ``stage1_aim`` and ``stage2_aim`` choose each stage's candidate
+    headings (:func:`raem_jax.candidates.sample_candidate_cameras`): ``"random"`` (yaw uniform,
+    pitch uniform in ``pitch_deg``, the view must see obstacle surface) or ``"anchor"`` (aimed at
+    obstacle surface near the stage's anchor: the closest path point in stage 1, the explored
+    map's center in stage 2; the earlier rule).
     """
 
     initial_views: tuple[tuple[float, float, float, float, float, float], ...] = ()
@@ -124,8 +132,17 @@ class ProtocolConfig:
     clearance: float = 0.2
     heights: tuple[float, float] = (0.5, 2.0)
     coverage_radius: float = 2.0
+    stage1_aim: str = "random"
+    stage2_aim: str = "random"
+    pitch_deg: tuple[float, float] = PITCH_DEG
 
     def __post_init__(self):
+        for name in ("stage1_aim", "stage2_aim"):
+            if getattr(self, name) not in AIMS:
+                raise ValueError(f"ProtocolConfig: {name} must be one of {', '.join(map(repr, AIMS))}, got {getattr(self, name)!r}")
+        lo, hi = self.pitch_deg
+        if not -90.0 <= lo <= hi <= 90.0:
+            raise ValueError(f"ProtocolConfig: pitch_deg must satisfy -90 <= min <= max <= 90, got {list(self.pitch_deg)}")
         for name in ("stage1_views", "stage2_views"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ProtocolConfig: {name} must be >= 0, got {getattr(self, name)}")

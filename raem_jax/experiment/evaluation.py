@@ -13,7 +13,12 @@ import numpy as np
 from ..gaussians import Gaussians
 from .config import ExperimentConfig
 
-__all__ = ["Evaluator", "surface_coverage"]
+__all__ = ["Evaluator", "FLOOR_SPLAT_GAP", "FLOOR_SPLAT_HEIGHT", "surface_coverage"]
+
+#: A scored Gaussian within this height (m) of the floor ...
+FLOOR_SPLAT_HEIGHT = 0.15
+#: ... and farther than this (m) from every obstacle surface is a floor splat (:meth:`Evaluator.floor_scored`).
+FLOOR_SPLAT_GAP = 0.2
 
 
 def _polyline_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -76,11 +81,29 @@ class Evaluator:
     def __init__(self, config: ExperimentConfig, scene, pc):
         from ..groundtruth import surface_distance
 
+        self.scene = scene
         self.path = np.asarray(scene.path, np.float64)
         self.pc = pc
         self.sigma_hat = config.evaluation.sigma_hat
         self.d_hat = surface_distance(scene, self.path, include_floor=not config.policy.floor_rule)
         self.samples = _coverage_samples(scene, self.path, config.protocol.coverage_radius)
+
+    def floor_scored(self, g: Gaussians, index: np.ndarray) -> list[int]:
+        """The waypoints whose AV@R-closest Gaussian is a floor splat by the ground truth's geometry.
+
+        A floor splat: its center lies within :data:`FLOOR_SPLAT_HEIGHT` of the floor and farther
+        than :data:`FLOOR_SPLAT_GAP` from the obstacle surface (the mesh without its floor), so it
+        stands for the floor, not for a low obstacle. None should set a waypoint's risk.
+        """
+        from ..groundtruth import surface_distance
+
+        k = np.flatnonzero(index >= 0)
+        if self.pc.floor_height is None or len(k) == 0:
+            return []
+        centers = np.asarray(g.means, np.float64)[index[k]]
+        low = centers[:, 2] - self.scene.floor_height <= FLOOR_SPLAT_HEIGHT
+        far = surface_distance(self.scene, centers) > FLOOR_SPLAT_GAP
+        return k[low & far].tolist()
 
     def obstacles(self, g: Gaussians):
         from ..risk import obstacle_mask
@@ -97,6 +120,7 @@ class Evaluator:
         per, mean, joint = path_w2(mu, sigma, self.d_hat, self.sigma_hat)
         cov = surface_coverage(self.samples, frames)
         return {
+            "floor_scored": self.floor_scored(g, np.asarray(index)),
             "alpha": np.asarray(alpha, np.float64).tolist(),
             "closest": np.asarray(index).astype(int).tolist(),
             "mu": np.asarray(mu, np.float64).tolist(),

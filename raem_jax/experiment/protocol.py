@@ -47,7 +47,7 @@ from ..frames import Frame, camera_to_dict, write_frame
 from ..gaussians import Gaussians
 from ..mapping import Mapper
 from ..ply import save_ply
-from ..policies import get_policy, policy_mask
+from ..policies import UNSEEN_MASK, PolicyConfig, get_policy, policy_mask
 from . import plots, rundir
 from .config import ExperimentConfig, ProtocolConfig, stage1_policy
 from .evaluation import Evaluator
@@ -109,9 +109,12 @@ def stage1_key(config: ExperimentConfig) -> str:
     pol = dataclasses.replace(config.policy, name=name, stage1=None)
     if not get_policy(name).masked:
         pol = dataclasses.replace(pol, beta1=0.2, beta2=1.0, radius=1.0)
+    if not get_policy(name).diagnostic:
+        pol = dataclasses.replace(pol, oracle_subset=PolicyConfig().oracle_subset)
     d = ProtocolConfig()
     prot = dataclasses.replace(
-        config.protocol, stage2_views=d.stage2_views, stage2_candidates=d.stage2_candidates, stage2_radius=d.stage2_radius
+        config.protocol, stage2_views=d.stage2_views, stage2_candidates=d.stage2_candidates, stage2_radius=d.stage2_radius,
+        stage2_aim=d.stage2_aim,
     )
     return _config.dump_config(dataclasses.replace(config, policy=pol, protocol=prot))
 
@@ -174,6 +177,27 @@ class _Run:
             if old.name != rundir.state_path(self.out, step).name:
                 old.unlink()
 
+    def try_candidates(self, cands: Camera, indices, step: int, tried: dict) -> np.ndarray:
+        """The oracle's ground truth: capture and fit each candidate on a copy of the map; its mean W2.
+
+        Each fit is what :meth:`fit` would do with that view (the mapper is deterministic), so the
+        chosen candidate's copy is kept as the step's result (``tried[i] = (frame, mapper, step, w2)``).
+        """
+        import copy
+
+        import jax
+
+        out = []
+        for n, i in enumerate(indices):
+            self.progress(step, self.total, f"oracle: capture and fit candidate {n + 1}/{len(indices)}")
+            frame = self.capture(jax.tree.map(lambda x: x[i], cands))
+            mapper = copy.deepcopy(self.mapper)
+            ms = mapper.add_frame(frame)
+            w2 = self.evaluate(mapper.gaussians, mapper.frames)["w2_mean"]
+            tried[int(i)] = (frame, mapper, ms, w2)
+            out.append(w2)
+        return np.asarray(out, np.float64)
+
     # ------------------------------------------------------------------ steps
     def initial_step(self) -> dict:
         t0 = time.perf_counter()
@@ -201,9 +225,9 @@ class _Run:
         """One NBV step; returns its record and H_train on the new map (reused by the next step)."""
         import jax
 
+        from ..candidates import sample_candidate_cameras
         from ..fisher import accumulate, uncertainty_image
-        from ..groundtruth import sample_candidate_cameras
-        from ..policies import TrainState, select
+        from ..policies import GroundTruth, TrainState, select
 
         t0 = time.perf_counter()
         cfg, prot, cap = self.config, self.config.protocol, self.config.capture
@@ -215,15 +239,16 @@ class _Run:
         self.progress(step, self.total, f"stage {stage}: sample candidates")
         t = time.perf_counter()
         if stage == 1:
-            around, n_cand, radius = "path", prot.stage1_candidates, prot.stage1_radius
+            around, n_cand, radius, aim = "path", prot.stage1_candidates, prot.stage1_radius, prot.stage1_aim
         else:
             obst = np.asarray(self.evaluate.obstacles(g))
             means = np.asarray(g.means, np.float64)[obst]
             around = means.mean(0) if len(means) else np.asarray(self.scene.path, float).mean(0)
-            n_cand, radius = prot.stage2_candidates, prot.stage2_radius
+            n_cand, radius, aim = prot.stage2_candidates, prot.stage2_radius, prot.stage2_aim
         cands = sample_candidate_cameras(
             self.scene, n_cand, around=around, radius=radius, heights=prot.heights, clearance=prot.clearance,
             seed=np.random.default_rng([cfg.seed, step]), width=cap.width, height=cap.height, fov_deg=cap.fov_deg,
+            aim=aim, pitch_deg=prot.pitch_deg,
         )
         wall["sample"] = time.perf_counter() - t
 
@@ -233,22 +258,28 @@ class _Run:
         if h_train is None:
             h_train = accumulate(g, cams, depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
-        sel = select(name, g, self.scene.path, cands, TrainState(h_train, cams), key, config=self.pc)
+        tried: dict[int, tuple] = {}  # the oracle's fits, by candidate index
+        truth = GroundTruth(self.scene.path, lambda idx: self.try_candidates(cands, idx, step, tried))
+        sel = select(name, g, self.scene.path, cands, TrainState(h_train, cams, truth), key, config=self.pc)
         scores = np.asarray(sel.scores, np.float64)
         wall["score"] = time.perf_counter() - t
 
         chosen = jax.tree.map(lambda x: x[sel.index], cands)
         before = np.asarray(uncertainty_image(g, chosen, h_train, lam=self.pc.lam))
-        self.progress(step, self.total, f"stage {stage}: capture")
-        t = time.perf_counter()
-        frame = self.capture(chosen)
-        wall["capture"] = time.perf_counter() - t
-
         phase = f"stage {stage}: fit ({cfg.mapping.iterations} iterations)"
-        self.progress(step, self.total, phase)
-        t = time.perf_counter()
-        ms = self.fit(frame, step, phase)
-        wall["fit"] = time.perf_counter() - t
+        if sel.index in tried:  # the oracle captured and fitted it already, on a copy of this map
+            frame, self.mapper, ms, _ = tried[sel.index]
+            write_frame(self.out / "frames", len(self.mapper.frames) - 1, frame)
+            wall["capture"] = wall["fit"] = 0.0
+        else:
+            self.progress(step, self.total, f"stage {stage}: capture")
+            t = time.perf_counter()
+            frame = self.capture(chosen)
+            wall["capture"] = time.perf_counter() - t
+            self.progress(step, self.total, phase)
+            t = time.perf_counter()
+            ms = self.fit(frame, step, phase)
+            wall["fit"] = time.perf_counter() - t
 
         self.progress(step, self.total, f"stage {stage}: evaluate")
         t = time.perf_counter()
@@ -273,6 +304,7 @@ class _Run:
             "candidates": {
                 "around": around if isinstance(around, str) else np.asarray(around, float).tolist(),
                 "radius": radius,
+                "aim": aim,
                 "w2c": np.asarray(cands.w2c, np.float64).tolist(),
             },
             "scores": scores.tolist(),
@@ -280,8 +312,10 @@ class _Run:
             "chosen_poses": [camera_to_dict(chosen)],
             "masked_policy": masked,
             "mask_size": sel.mask_size,
+            "mask_seen": sel.mask_seen,
             "mask_empty": bool(masked and sel.mask_size == 0),
-            "fallback": "unmasked score" if sel.fell_back else None,
+            "fallback": sel.fallback,
+            "oracle_w2": {str(i): v[3] for i, v in sorted(tried.items())} if tried else None,
             "raem_mask_size_paper": paper_mask,
             "uncertainty_sum": {"before": float(before.sum()), "after": float(after.sum())},
             "mapping": [ms.to_dict()],
@@ -337,12 +371,16 @@ class _Run:
             "eps": self.pc.eps,
             "num_gaussians": last["num_gaussians"],
             "coverage": last["coverage"],
+            "floor_scored": last["floor_scored"],
             "w2_mean_per_step": [r["w2_mean"] for r in records],
             "w2_mean_after_stage1": next((r["w2_mean"] for r in records if r["step"] == self.config.protocol.stage1_views), None),
             "mask_sizes_stage2": [r["mask_size"] for r in stage2],
             "raem_mask_sizes_paper_stage2": [r["raem_mask_size_paper"] for r in stage2],
+            "mask_seen_stage2": [r.get("mask_seen") for r in stage2],
             "mask_empty_steps": [r["step"] for r in records if r.get("mask_empty")],
+            "mask_unseen_steps": [r["step"] for r in records if r.get("fallback") == UNSEEN_MASK],
             "fallback_steps": [r["step"] for r in records if r.get("fallback")],
+            "aim": {"stage1": self.config.protocol.stage1_aim, "stage2": self.config.protocol.stage2_aim},
             "wall_s": wall,
         }
         if self.config.evaluation.plots:

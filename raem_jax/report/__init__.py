@@ -25,11 +25,16 @@ scenes (``overall``: every scene and seed):
   same paired comparison of every column (as ``b``) against RaEM at the paper's beta1 = 0.2 (as
   ``r``), whose runs share stage 1 with it.
 
+- Stage 2 (:func:`stage2_table`): per column, the W2 after stage 1 and at the end, the stage-2
+  gain (their difference), the fallbacks (empty and unseen masks), and the share of the oracle
+  ceiling's gain, ``sum(gain) / sum(oracle gain)`` over the scene-seeds where the oracle ran; the
+  oracle (a diagnostic) is listed apart, last.
+
 A column with no runs is shown as absent (``–`` in Markdown, an empty CSV cell), never as 0;
 runs that failed, did not finish or have a non-finite W2 are listed and left out of the tables.
 """
 
-from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, table1, table2
+from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, stage2_table, table1, table2
 from .write import write_report
 
-__all__ = ["ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "table1", "table2", "write_report"]
+__all__ = ["ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "stage2_table", "table1", "table2", "write_report"]

@@ -14,7 +14,8 @@ import numpy as np
 
 __all__ = [
     "ABSENT", "FLOOR", "METRICS", "PAIRS", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
-    "paired_comparison", "raem_column", "scenes_of", "table1", "table2", "table2_columns", "TABLE2_REFERENCE", "usable_runs",
+    "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE",
+    "usable_runs",
 ]
 
 #: Table I: (baseline policy, RaEM policy) pairs, and the floor.
@@ -274,4 +275,63 @@ def table2(runs: Sequence[ReportRun]) -> list[dict]:
                 "runs_with_empty": sum(bool(r.metrics.get("mask_empty_steps")) for r in sel) if sel else None,
                 "paired": paired_comparison([b[k] for k in keys], [r[k] for k in keys]) if keys else None,
             })
+    return rows
+
+
+def _diagnostic(policy: str | None) -> bool:
+    """Whether ``policy`` is a registered diagnostic (the oracle ceiling), reported apart."""
+    from ..policies import get_policy, policy_names
+
+    return policy in policy_names() and get_policy(policy).diagnostic
+
+
+def _aim(run: ReportRun) -> str:
+    """The candidate heading rules of a run, ``stage 1 / stage 2`` (runs before the option: aimed)."""
+    aim = run.metrics.get("aim") or {"stage1": "anchor", "stage2": "anchor"}
+    return f"{aim['stage1']} / {aim['stage2']}"
+
+
+def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
+    """What stage 2 did per column, every scene pooled, with the share of the oracle's gain.
+
+    For a run, the stage-2 gain is ``W2 after stage 1 - final W2`` (positive: stage 2 lowered it).
+    A column's share of the oracle's gain pools the runs that have an oracle run of the same scene
+    and seed (one shared stage 1): ``sum(gain) / sum(oracle gain)``.
+
+    Returns:
+        One dict per column (diagnostics last): ``column``, ``diagnostic``, ``aim`` (the heading
+        rules that ran, ``stage 1 / stage 2``), ``after_stage1`` and ``final`` (:func:`mean_ci` of
+        the W2 mean), ``gain`` (:func:`mean_ci` of the per-run gain), ``oracle_share`` (None without
+        oracle pairs) and ``oracle_pairs``, ``empty_steps``, ``unseen_steps`` and ``stage2_steps``
+        (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed).
+    """
+    ok, _ = usable_runs(runs)
+    ok = [r for r in ok if r.metrics.get("w2_mean_after_stage1") is not None]
+    columns = sorted(dict.fromkeys(r.column for r in ok), key=lambda c: _diagnostic(next(r.policy for r in ok if r.column == c)))
+    oracle = {}
+    for r in ok:
+        if _diagnostic(r.policy):
+            oracle[(r.scene, r.seed)] = as_float(r.metrics["w2_mean_after_stage1"]) - as_float(r.metrics["w2_mean"])
+    rows = []
+    for column in columns:
+        sel = [r for r in ok if r.column == column]
+        s1 = [as_float(r.metrics["w2_mean_after_stage1"]) for r in sel]
+        final = [as_float(r.metrics["w2_mean"]) for r in sel]
+        gains = {(r.scene, r.seed): a - b for r, a, b in zip(sel, s1, final)}
+        pairs = [k for k in gains if k in oracle]
+        total = sum(oracle[k] for k in pairs)
+        rows.append({
+            "column": column,
+            "diagnostic": _diagnostic(sel[0].policy),
+            "aim": ", ".join(sorted({_aim(r) for r in sel})),
+            "after_stage1": mean_ci(s1),
+            "final": mean_ci(final),
+            "gain": mean_ci(list(gains.values())),
+            "oracle_share": sum(gains[k] for k in pairs) / total if pairs and total != 0 else None,
+            "oracle_pairs": len(pairs),
+            "empty_steps": sum(len(r.metrics.get("mask_empty_steps", [])) for r in sel),
+            "unseen_steps": sum(len(r.metrics.get("mask_unseen_steps", [])) for r in sel),
+            "stage2_steps": sum(len(r.metrics.get("mask_sizes_stage2", [])) for r in sel),
+            "floor_scored": sum(len(r.metrics.get("floor_scored", [])) for r in sel),
+        })
     return rows

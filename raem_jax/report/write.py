@@ -22,6 +22,7 @@ from .tables import (
     collect_runs,
     raem_column,
     scenes_of,
+    stage2_table,
     table1,
     table2,
     table2_columns,
@@ -113,6 +114,20 @@ def _table1_md(rows, metric) -> str:
     return "\n".join(lines)
 
 
+def _stage2_md(rows) -> str:
+    lines = [
+        "| column | heading rule (stage 1 / 2) | W2 after stage 1 | final W2 | stage-2 gain | share of the oracle's gain (pairs) "
+        "| fallbacks: empty / unseen mask (stage-2 steps) | floor splats scored |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        name = f"{r['column']} (diagnostic ceiling)" if r["diagnostic"] else r["column"]
+        share = ABSENT if r["oracle_share"] is None else f"{100 * r['oracle_share']:.0f} % ({r['oracle_pairs']})"
+        lines.append(f"| {name} | {r['aim']} | {_cell(r['after_stage1'])} | {_cell(r['final'])} | {_cell(r['gain'])} | {share} "
+                     f"| {r['empty_steps']} / {r['unseen_steps']} ({r['stage2_steps']}) | {r['floor_scored']} |")
+    return "\n".join(lines)
+
+
 def _table2_md(rows, scenes) -> str:
     head = ("| column | W2 mean, all scenes | empty mask (stage-2 steps) | " + " | ".join(f"{s}" for s in scenes)
             + f" | paired Δ (column − {TABLE2_REFERENCE}) [95 % CI] | p | RaEM lower |")
@@ -179,7 +194,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     if scenes and t2_cols:
         plot_points(out / "w2_table2.png", ok, scenes, t2_cols, "Table II: W2 mean per radius rule (grey: seeds; blue: mean, 95 % CI)")
         plots.append(("W2 per radius rule and scene (Table II)", "w2_table2.png"))
-    all_cols = list(dict.fromkeys([*t1_cols, *t2_cols]))
+    all_cols = list(dict.fromkeys([*t1_cols, *t2_cols, *(r.column for r in ok)]))
     if scenes and all_cols:
         plot_views(out / "w2_views.png", ok, scenes, all_cols)
         plots.append(("W2 against the number of views", "w2_views.png"))
@@ -215,6 +230,17 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         t1_md,
         "",
         "CSV: [table1.csv](table1.csv).",
+        "",
+        "## Stage 2: what its views changed, and the headroom",
+        "",
+        "Every scene pooled. Stage-2 gain: W2 after stage 1 − final W2 (positive: stage 2 lowered it). The oracle "
+        "(a diagnostic with the ground truth, never a method) keeps, among a subset of each step's candidates, the one whose "
+        "capture and fit give the lowest true W2; a column's share of its gain pools the runs with an oracle run of the same "
+        "scene and seed. Fallbacks: stage-2 steps where the masked policy used its unmasked score because the mask was "
+        "empty or no candidate saw it. Floor splats scored: final waypoints whose AV@R-closest Gaussian lies within 0.15 m "
+        "of the floor and over 0.2 m from every obstacle.",
+        "",
+        _stage2_md(stage2_table(runs)),
         "",
         "## Table II: radius rules (RaEM-FisherRF stage 2)",
         "",
