@@ -177,16 +177,18 @@ class _Run:
             if old.name != rundir.state_path(self.out, step).name:
                 old.unlink()
 
-    def try_candidates(self, cands: Camera, indices, step: int, tried: dict) -> np.ndarray:
+    def try_candidates(self, cands: Camera, indices, step: int, tried: dict, wall: dict) -> np.ndarray:
         """The oracle's ground truth: capture and fit each candidate on a copy of the map; its mean W2.
 
         Each fit is what :meth:`fit` would do with that view (the mapper is deterministic), so the
         chosen candidate's copy is kept as the step's result (``tried[i] = (frame, mapper, step, w2)``).
+        The time it takes is the step's ``oracle`` phase.
         """
         import copy
 
         import jax
 
+        t0 = time.perf_counter()
         out = []
         for n, i in enumerate(indices):
             self.progress(step, self.total, f"oracle: capture and fit candidate {n + 1}/{len(indices)}")
@@ -196,6 +198,7 @@ class _Run:
             w2 = self.evaluate(mapper.gaussians, mapper.frames)["w2_mean"]
             tried[int(i)] = (frame, mapper, ms, w2)
             out.append(w2)
+        wall["oracle"] = wall.get("oracle", 0.0) + time.perf_counter() - t0
         return np.asarray(out, np.float64)
 
     # ------------------------------------------------------------------ steps
@@ -259,10 +262,10 @@ class _Run:
             h_train = accumulate(g, cams, depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
         tried: dict[int, tuple] = {}  # the oracle's fits, by candidate index
-        truth = GroundTruth(self.scene.path, lambda idx: self.try_candidates(cands, idx, step, tried))
+        truth = GroundTruth(self.scene.path, lambda idx: self.try_candidates(cands, idx, step, tried, wall))
         sel = select(name, g, self.scene.path, cands, TrainState(h_train, cams, truth), key, config=self.pc)
         scores = np.asarray(sel.scores, np.float64)
-        wall["score"] = time.perf_counter() - t
+        wall["score"] = time.perf_counter() - t - wall.get("oracle", 0.0)
 
         chosen = jax.tree.map(lambda x: x[sel.index], cands)
         before = np.asarray(uncertainty_image(g, chosen, h_train, lam=self.pc.lam))
@@ -348,7 +351,7 @@ class _Run:
         g = self.mapper.gaussians
         save_ply(self.out / "map.ply", g)
         last = records[-1]
-        phases = ("sample", "score", "capture", "fit", "evaluate")
+        phases = ("sample", "score", "oracle", "capture", "fit", "evaluate")
         wall = {p: float(sum(r["wall_s"].get(p, 0.0) for r in records)) for p in phases}
         wall["steps"] = float(sum(r["wall_s"]["total"] for r in records))
         stage2 = [r for r in records if r["stage"] == 2]
