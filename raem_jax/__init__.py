@@ -3,7 +3,7 @@
 Modules, in the one-way order in which they import each other (each only imports modules before
 it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
 types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``config``, ``scenes``,
-``ply``, ``render``, ``metrics``, ``groundtruth``, ``frames``, ``fisher``, ``mapping``,
+``ply``, ``render``, ``metrics``, ``groundtruth``, ``candidates``, ``frames``, ``fisher``, ``mapping``,
 ``policies``, ``experiment``, ``report``, ``sweep``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher ->
 policies -> experiment.
 
@@ -12,13 +12,14 @@ here. ``raem_jax.render`` is the function; its package is ``raem_jax.render`` in
 (``from raem_jax.render import bin_tiles`` works as usual).
 """
 
-from . import camera, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, report, risk, scenes, sweep
+from . import camera, candidates, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, report, risk, scenes, sweep
 from ._checks import MissingFileError, checked_jit
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
+from .candidates import sample_candidate_cameras
 from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
 from .frames import Frame, read_frames, write_frames
 from .gaussians import MIN_CAPACITY, Gaussians, bucket_capacity
-from .groundtruth import RGBDRenderer, free_space, sample_candidate_cameras, surface_distance
+from .groundtruth import RGBDRenderer, free_space, surface_distance
 from .mapping import Mapper, MappingConfig, MappingStep, fit_views
 from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
@@ -32,6 +33,7 @@ from .sweep import Sweep, SweepError, SweepRun, load_sweep, run_sweep
 __all__ = [
     # modules
     "camera",
+    "candidates",
     "config",
     "fisher",
     "frames",

@@ -1,10 +1,11 @@
-"""Ground truth from a mesh scene: RGB-D views, exact surface distances, free space, candidate poses.
+"""Ground truth from a mesh scene: RGB-D views, exact surface distances, free space.
 
 - :class:`RGBDRenderer` renders RGB and z-depth with pyrender (offscreen EGL), one OpenGL context
   per scene reused for every view, exactly consistent with :class:`raem_jax.Camera` (SPEC 2).
 - :func:`surface_distance` is the exact closest-point distance to the mesh triangles, without
   the floor faces by default (SPEC 6): the ground truth ``d_hat_k`` of SPEC 9.
-- :func:`free_space` and :func:`sample_candidate_cameras` give the candidate poses of SPEC 9.
+- :func:`free_space` and :func:`supported` say where a camera may stand; the candidate poses built
+  on them are in :mod:`raem_jax.candidates`.
 
 Choices the spec leaves open (also in ``docs/groundtruth.md``):
 
@@ -29,7 +30,7 @@ import trimesh
 from jaxtyping import ArrayLike, Bool, Float, Real, UInt8
 
 from ._checks import NestedList
-from .camera import Camera, look_at, stack_cameras
+from .camera import Camera
 from .scenes import geometry
 from .scenes.scene import FLOOR_MARGIN, Scene
 
@@ -39,7 +40,6 @@ __all__ = [
     "surface_distance",
     "free_space",
     "supported",
-    "sample_candidate_cameras",
     "CAMERA_HEIGHTS",
     "CLEARANCE",
 ]
@@ -316,164 +316,3 @@ def supported(scene: Scene, points: Real[ArrayLike, "*n 3"] | NestedList, floor_
     ok = (face >= 0) & (flat[:, 2] > scene.floor_height)
     ok[ok] = floor[face[ok]]
     return ok.reshape(p.shape[:-1])
-
-
-# --------------------------------------------------------------------------- candidate poses
-def _generator(seed) -> np.random.Generator:
-    """A numpy Generator from an int, a Generator, or a JAX PRNG key (typed or raw uint32)."""
-    if isinstance(seed, np.random.Generator):
-        return seed
-    if isinstance(seed, (int, np.integer)):
-        return np.random.default_rng(int(seed))
-    import jax
-
-    arr = seed
-    if hasattr(arr, "dtype") and jax.dtypes.issubdtype(arr.dtype, jax.dtypes.prng_key):
-        arr = jax.random.key_data(arr)
-    arr = np.asarray(arr)
-    if arr.dtype.kind not in "ui" or arr.size == 0:
-        raise ValueError(f"seed must be an int, a numpy Generator or a JAX PRNG key, got {type(seed).__name__}")
-    return np.random.default_rng([int(x) for x in arr.astype(np.uint64).ravel()])
-
-
-def _closest_on_polyline(path: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Horizontal distance (M,) from points ``xy`` to the path's polyline and the closest 3D path point (M, 3)."""
-    if len(path) == 1:
-        closest = np.broadcast_to(path[0], (len(xy), 3)).copy()
-        return np.linalg.norm(xy - path[0, :2], axis=1), closest
-    a, b = path[:-1], path[1:]
-    ab = (b - a)[None, :, :2]
-    ap = xy[:, None, :] - a[None, :, :2]
-    denom = np.maximum(np.sum(ab**2, -1), 1e-18)
-    t = np.clip(np.sum(ap * ab, -1) / denom, 0.0, 1.0)
-    d = np.linalg.norm(ap - t[..., None] * ab, axis=-1)
-    k = np.argmin(d, axis=1)
-    rows = np.arange(len(xy))
-    closest = a[k] + t[rows, k][:, None] * (b[k] - a[k])
-    return d[rows, k], closest
-
-
-def sample_candidate_cameras(
-    scene: Scene,
-    n: int,
-    *,
-    around: str | Real[ArrayLike, "3"] | NestedList = "path",
-    radius: float = 2.0,
-    heights: tuple[float, float] = CAMERA_HEIGHTS,
-    clearance: float = CLEARANCE,
-    seed=0,
-    width: int = 256,
-    height: int = 256,
-    fov_deg: float = 90.0,
-    near: float = 0.01,
-    far: float = 100.0,
-    n_targets: int = 128,
-    max_rounds: int = 200,
-) -> Camera:
-    """``n`` candidate cameras (stacked, batch ``(n,)``) near the path or a point, looking at scene content (SPEC 9).
-
-    The sampling rule, seeded by ``seed`` (int, numpy Generator or JAX key):
-
-    1. Position: uniform over the horizontal region within ``radius`` of the anchor set (the
-       path's polyline for ``around="path"``, else the given 3D point), at a height uniform in
-       ``floor_height + heights``.
-    2. Keep it if it is in free space (``clearance`` from every surface, floor included) and
-       supported (:func:`supported`: the drop below it meets the floor, so it is inside the scene
-       and not above furniture).
-    3. Orientation: look at a point of the obstacle surface (mesh without floor) drawn from the
-       ``n_targets`` surface samples nearest to the anchor (the closest path point, or the given
-       point), visible from the camera (unobstructed line of sight), at least 0.25 m away and not
-       steeper than 72 degrees from horizontal; image up as close to +z as possible
-       (:func:`raem_jax.look_at`). A position without such a target is dropped.
-
-    Arguments:
-        scene: the scene (mesh, floor height, path).
-        n: how many cameras.
-        around: ``"path"`` (within ``radius`` of the path) or a 3D point (e.g. the explored map's center).
-        radius: horizontal distance (m) from the anchor.
-        heights: camera heights above the floor (m), ``(low, high)``.
-        clearance: free-space distance (m) to every surface.
-        seed: an int, a NumPy Generator or a JAX key.
-        width, height, fov_deg, near, far: the cameras' intrinsics and clip range (:func:`raem_jax.look_at`).
-        n_targets: surface samples nearest to the anchor that a camera may look at.
-        max_rounds: proposal rounds before giving up.
-
-    Returns:
-        A stacked :class:`~raem_jax.camera.Camera` of batch shape ``(n,)``.
-
-    Raises ``ValueError`` for bad arguments and when ``max_rounds`` proposal rounds do not give ``n``.
-    """
-    if not (isinstance(n, (int, np.integer)) and n >= 1):
-        raise ValueError(f"sample_candidate_cameras: n must be a positive integer, got {n!r}")
-    if not (np.isfinite(radius) and radius > 0):
-        raise ValueError(f"sample_candidate_cameras: radius must be positive, got {radius}")
-    h_lo, h_hi = (float(h) for h in heights)
-    if not (np.isfinite(h_lo) and np.isfinite(h_hi) and 0 < h_lo <= h_hi):
-        raise ValueError(f"sample_candidate_cameras: heights must satisfy 0 < min <= max, got {heights}")
-    if isinstance(around, str):
-        if around != "path":
-            raise ValueError(f"sample_candidate_cameras: around must be 'path' or a 3D point, got {around!r}")
-        anchors = scene.path
-        if len(anchors) == 0:
-            raise ValueError(f"sample_candidate_cameras: scene {scene.name!r} has no path; pass around=<3D point>")
-    else:
-        point = np.asarray(around, dtype=np.float64)
-        if point.shape != (3,) or not np.all(np.isfinite(point)):
-            raise ValueError(f"sample_candidate_cameras: around must be 'path' or a finite 3D point, got {around!r}")
-        anchors = point[None]
-    rng = _generator(seed)
-    obstacles = scene.obstacle_mesh()
-    if len(obstacles.faces) == 0:
-        raise ValueError(f"sample_candidate_cameras: scene {scene.name!r} has no obstacle surface to look at")
-    surface = _surface_samples(scene, obstacles)
-    from scipy.spatial import cKDTree
-
-    tree = scene._cache.get("surface_tree")
-    if tree is None:
-        tree = scene._cache["surface_tree"] = cKDTree(surface)
-    k_targets = min(n_targets, len(surface))
-    lo = anchors[:, :2].min(0) - radius
-    hi = anchors[:, :2].max(0) + radius
-    cams: list[Camera] = []
-    batch = max(64, 2 * n)
-    for _ in range(max_rounds):
-        xy = rng.uniform(lo, hi, (batch, 2))
-        z = scene.floor_height + rng.uniform(h_lo, h_hi, batch)
-        dist, closest = _closest_on_polyline(anchors, xy)
-        pos = np.column_stack([xy, z])[dist <= radius]
-        closest = closest[dist <= radius]
-        if len(pos) == 0:
-            continue
-        ok = free_space(scene, pos, clearance)
-        ok[ok] = supported(scene, pos[ok])
-        pos, closest = pos[ok], closest[ok]
-        if len(pos) == 0:
-            continue
-        _, idx = tree.query(closest, k=k_targets)
-        idx = np.asarray(idx).reshape(len(pos), -1)
-        pick = idx[np.arange(len(pos)), rng.integers(0, idx.shape[1], len(pos))]
-        target = surface[pick]
-        ray = target - pos
-        length = np.linalg.norm(ray, axis=1)
-        steep = np.abs(ray[:, 2]) > 0.95 * np.maximum(length, 1e-12)
-        good = (length >= 0.25) & ~steep
-        t, _ = geometry.first_hits(scene.mesh, pos[good], ray[good])
-        vis = np.zeros(len(pos), dtype=bool)
-        vis[good] = t >= 1.0 - 1e-3 / np.maximum(length[good], 1e-3)
-        for p_, t_ in zip(pos[vis], target[vis]):
-            cams.append(look_at(p_, t_, (0.0, 0.0, 1.0), width=width, height=height, fov_deg=fov_deg, near=near, far=far))
-            if len(cams) == n:
-                return stack_cameras(cams)
-    raise ValueError(
-        f"sample_candidate_cameras: found only {len(cams)} of {n} candidates in scene {scene.name!r} after "
-        f"{max_rounds} rounds (radius {radius} m, heights {heights}, clearance {clearance} m)"
-    )
-
-
-def _surface_samples(scene: Scene, obstacles: trimesh.Trimesh, count: int = 20000) -> np.ndarray:
-    """Area-uniform samples of the obstacle surface (fixed seed, cached on the scene)."""
-    samples = scene._cache.get("surface_samples")
-    if samples is None:
-        samples, _ = trimesh.sample.sample_surface(obstacles, count, seed=0)
-        samples = scene._cache["surface_samples"] = np.asarray(samples, dtype=np.float64)
-    return samples

@@ -1,8 +1,7 @@
-"""Ground truth: pyrender RGB-D against trimesh ray casting, exact distances, free space, candidate poses."""
+"""Ground truth: pyrender RGB-D against trimesh ray casting, exact distances, free space."""
 
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 import trimesh
@@ -10,13 +9,8 @@ from scipy.spatial import cKDTree
 
 from raem_jax import scenes
 from raem_jax.camera import Camera, look_at, unstack_cameras
-from raem_jax.groundtruth import (
-    RGBDRenderer,
-    free_space,
-    sample_candidate_cameras,
-    supported,
-    surface_distance,
-)
+from raem_jax.candidates import sample_candidate_cameras
+from raem_jax.groundtruth import RGBDRenderer, free_space, supported, surface_distance
 from raem_jax.scenes import geometry
 
 MESHES = Path(__file__).resolve().parents[1] / ".." / "shared" / "meshes"
@@ -114,7 +108,7 @@ def test_depth_offset_measured_is_a_subpixel_sample(renderer):
 
 
 def test_depth_matches_raycasting_random_poses(scene, renderer):
-    cams = unstack_cameras(sample_candidate_cameras(scene, 4, seed=3, width=64, height=64))
+    cams = unstack_cameras(sample_candidate_cameras(scene, 4, seed=3, width=64, height=64, aim="anchor"))
     cams += tilted_floor_views(scene)
     for i, cam in enumerate(cams):
         _, depth = renderer.render(cam)
@@ -290,54 +284,3 @@ def test_free_space_and_support(scene):
     with pytest.raises(ValueError, match="clearance"):
         free_space(scene, pts, -1.0)
 
-
-# --------------------------------------------------------------------------- candidates
-def _check_candidates(scene, cams, n, anchor_xy_dist, radius):
-    assert cams.batch_shape == (n,)
-    pos = np.asarray(cams.position)
-    assert np.all(anchor_xy_dist(pos[:, :2]) <= radius + 1e-9)
-    h = pos[:, 2] - scene.floor_height
-    assert np.all((h >= 0.5) & (h <= 2.0))
-    assert np.all(surface_distance(scene, pos, include_floor=True) >= 0.2)
-    assert np.all(supported(scene, pos))
-    # the optical axis hits scene content
-    fwd = np.asarray(cams.rotation)[:, 2, :]
-    t, face = geometry.first_hits(scene.mesh, pos, fwd)
-    assert np.all(face >= 0)
-
-
-def test_candidates_near_path(scene):
-    from raem_jax.groundtruth import _closest_on_polyline
-
-    cams = sample_candidate_cameras(scene, 25, seed=0, width=32, height=32)
-    _check_candidates(scene, cams, 25, lambda xy: _closest_on_polyline(scene.path, xy)[0], 2.0)
-    again = sample_candidate_cameras(scene, 25, seed=0, width=32, height=32)
-    np.testing.assert_array_equal(np.asarray(cams.w2c), np.asarray(again.w2c))
-    other = sample_candidate_cameras(scene, 25, seed=1, width=32, height=32)
-    assert not np.allclose(np.asarray(cams.w2c), np.asarray(other.w2c))
-
-
-def test_candidates_near_point_with_jax_key(scene):
-    point = np.array([2.0, 2.0, 1.0])
-    key = jax.random.key(7)
-    cams = sample_candidate_cameras(scene, 10, around=point, radius=1.0, seed=key, width=32, height=32)
-    _check_candidates(scene, cams, 10, lambda xy: np.linalg.norm(xy - point[:2], axis=1), 1.0)
-    raw = sample_candidate_cameras(scene, 10, around=point, radius=1.0, seed=jax.random.PRNGKey(7), width=32, height=32)
-    assert raw.batch_shape == (10,)
-    with RGBDRenderer(scene) as r:
-        _, depth = r.render_many(cams)
-    assert (depth > 0).mean() > 0.5
-
-
-def test_candidates_bad_arguments(scene):
-    with pytest.raises(ValueError, match="radius"):
-        sample_candidate_cameras(scene, 3, radius=-1.0)
-    with pytest.raises(ValueError, match="heights"):
-        sample_candidate_cameras(scene, 3, heights=(2.0, 1.0))
-    with pytest.raises(ValueError, match="around"):
-        sample_candidate_cameras(scene, 3, around=[np.nan, 0, 0])
-    no_path = scenes.Scene("no_path", scene.mesh, np.zeros((0, 3)), scene.floor_height)
-    with pytest.raises(ValueError, match="no path"):
-        sample_candidate_cameras(no_path, 3)
-    with pytest.raises(ValueError, match="found only"):  # a point far outside the scene
-        sample_candidate_cameras(scene, 3, around=[50.0, 50.0, 1.0], radius=1.0, max_rounds=3)
