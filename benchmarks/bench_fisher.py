@@ -25,7 +25,7 @@ from scipy.stats import spearmanr
 from common import surface_map, synthetic_volume  # the renderer benchmark's scenes (benchmarks/ is on sys.path)
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
-from raem_jax.groundtruth import sample_candidate_cameras
+from raem_jax.candidates import sample_candidate_cameras
 from raem_jax.render import pair_capacity, render
 from raem_jax.scenes import procedural
 
@@ -119,7 +119,7 @@ def surface(args) -> None:
     cam = fisher.canonical_camera(cam, jnp.float32)
     print(f"surface map, N = {g.capacity}, 256 x 256, float32")
     diagonal_ratio(g, cam, args.repeats)
-    cands = sample_candidate_cameras(procedural("default"), args.surface_candidates, seed=1)
+    cands = sample_candidate_cameras(procedural("default"), args.surface_candidates, seed=1, aim="anchor")
     cands = fisher.canonical_camera(cands, jnp.float32)
     h_train = fisher.accumulate(g, [cam], chunk=1)
     cap_all = pair_capacity(g, cands)

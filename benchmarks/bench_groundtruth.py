@@ -21,7 +21,8 @@ import numpy as np  # noqa: E402
 
 from raem_jax import scenes  # noqa: E402
 from raem_jax.camera import unstack_cameras  # noqa: E402
-from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance  # noqa: E402
+from raem_jax.candidates import sample_candidate_cameras  # noqa: E402
+from raem_jax.groundtruth import RGBDRenderer, surface_distance  # noqa: E402
 
 
 def largest_scene() -> str:
@@ -31,7 +32,7 @@ def largest_scene() -> str:
 
 def bench(name: str, n_views: int, size: int = 256) -> dict:
     scene = scenes.procedural(name)
-    cams = unstack_cameras(sample_candidate_cameras(scene, n_views, seed=0, width=size, height=size))
+    cams = unstack_cameras(sample_candidate_cameras(scene, n_views, seed=0, width=size, height=size, aim="anchor"))
     t0 = time.perf_counter()
     renderer = RGBDRenderer(scene)
     setup = time.perf_counter() - t0

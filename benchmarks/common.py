@@ -13,7 +13,8 @@ import numpy as np
 
 from raem_jax import Camera, Gaussians
 from raem_jax.camera import unstack_cameras
-from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras
+from raem_jax.candidates import sample_candidate_cameras
+from raem_jax.groundtruth import RGBDRenderer
 from raem_jax.mapping import unproject
 from raem_jax.scenes import procedural
 
@@ -71,7 +72,7 @@ def surface_map(n: int = 400_000, *, scene: str = "default", views: int = 10, se
     Returns the map and a camera inside the room (one of the candidate poses, not a mapping view).
     """
     sc = procedural(scene)
-    cams = unstack_cameras(sample_candidate_cameras(sc, views + 1, seed=seed))
+    cams = unstack_cameras(sample_candidate_cameras(sc, views + 1, seed=seed, aim="anchor"))
     parts = []
     with RGBDRenderer(sc) as gt:
         for cam in cams[:views]:
