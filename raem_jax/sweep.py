@@ -221,7 +221,7 @@ def load_sweep(source) -> Sweep:
     grid_rows = [list(zip(grid, row)) for row in itertools.product(*grid.values())]
     variant_rows = [list(v.items()) for v in variants] or [[]]
 
-    from .scenes import suite
+    from .scenes import scene_names
 
     runs, names, texts = [], {}, {}
     for g, z, v in itertools.product(grid_rows, zip_rows, variant_rows):
@@ -232,8 +232,8 @@ def load_sweep(source) -> Sweep:
             config = load_experiment_config(base, overrides)
         except ValueError as e:
             raise SweepError(f"{path}: run {name}: {e}") from None
-        if config.scene.mesh is None and config.scene.name not in suite():
-            raise SweepError(f"{path}: run {name}: scene.name: unknown procedural scene {config.scene.name!r}; choose one of {', '.join(suite())}")
+        if config.scene.mesh is None and config.scene.name not in scene_names():
+            raise SweepError(f"{path}: run {name}: scene.name: unknown procedural scene {config.scene.name!r}; choose one of {', '.join(scene_names())}")
         if name in names:
             raise SweepError(f"{path}: two runs are both named {name!r}; give the values distinct spellings")
         text = _config.dump_config(config)

@@ -75,11 +75,11 @@ class Results:
 
 def build_scene(config: ExperimentConfig):
     """The :class:`raem_jax.scenes.Scene` of ``config.scene`` (procedural by name, or a user mesh with its path)."""
-    from ..scenes import load_scene, procedural
+    from ..scenes import by_name, load_scene
 
     sc = config.scene
     if sc.mesh is None:
-        scene = procedural(sc.name)
+        scene = by_name(sc.name)
     else:
         scene = load_scene(sc.mesh, scale=sc.scale, up=sc.up, path_file=sc.path, floor_height=sc.floor_height)
     if len(scene.path) == 0:
