@@ -10,6 +10,13 @@ opacity logit, so they can never composite even where a consumer forgets the mas
 An optional full covariance (anisotropic scenes imported from other 3DGS tools) is kept as
 ``log_scales_xyz`` (N, 3) and ``quats`` (N, 4, w first); ``log_scales`` then holds the mean log
 scale, the isotropic radius the renderer uses.
+
+An optional ``floor`` label (N,) marks the Gaussians born on the floor (a float 0/1 leaf like
+``active``, ``None`` for an unlabelled map). The mapper sets it from the surface a Gaussian's
+pixel saw (``docs/mapping.md``, "Floor labels"); no render, gradient or optimizer step reads or
+changes it, and :func:`raem_jax.risk.obstacle_mask` leaves labelled Gaussians out of the risk
+whatever their center's height. Every operation here (padding, gathering, appending, compacting,
+pruning, dtype casts) carries it along with its Gaussian.
 """
 
 from __future__ import annotations
@@ -73,7 +80,7 @@ class _Count(int):
 
 
 class Gaussians(eqx.Module):
-    """Isotropic Gaussians (SPEC 3): centers, log std-devs, opacity logits, colors, active mask."""
+    """Isotropic Gaussians: centers, log std-devs, opacity logits, colors, active mask, optional floor labels."""
 
     means: Float[Array, "n 3"] = eqx.field(converter=float_leaf)
     log_scales: Float[Array, " n"] = eqx.field(converter=float_leaf)
@@ -82,6 +89,7 @@ class Gaussians(eqx.Module):
     active: Float[Array, " n"] | None = None
     log_scales_xyz: Float[Array, "n 3"] | None = None
     quats: Float[Array, "n 4"] | None = None
+    floor: Float[Array, " n"] | None = None
 
     def __check_init__(self):
         n = self.means.shape[0] if self.means.ndim == 2 else -1
@@ -94,6 +102,7 @@ class Gaussians(eqx.Module):
             "active": (n,),
             "log_scales_xyz": (n, 3),
             "quats": (n, 4),
+            "floor": (n,),
         }
         for name, shape in expect.items():
             leaf = getattr(self, name)
@@ -101,7 +110,7 @@ class Gaussians(eqx.Module):
                 raise ValueError(f"Gaussians: {name} must have shape {shape}, got {tuple(leaf.shape)}")
         if (self.log_scales_xyz is None) != (self.quats is None):
             raise ValueError("Gaussians: log_scales_xyz and quats must be given together (anisotropic scene)")
-        for name in ("means", "log_scales", "logit_opacities", "rgb", "active", "log_scales_xyz", "quats"):
+        for name in ("means", "log_scales", "logit_opacities", "rgb", "active", "log_scales_xyz", "quats", "floor"):
             _check_finite(name, getattr(self, name))
 
     # ---------------------------------------------------------------- constructors
@@ -115,11 +124,13 @@ class Gaussians(eqx.Module):
         *,
         capacity: int | Literal["bucket"] | None = None,
         dtype=None,
+        floor=None,
     ) -> "Gaussians":
         """Gaussians from centers (m), standard deviations (m), opacities in (0, 1) and colors.
 
-        Defaults: opacity 0.5 (logit 0), gray color. ``capacity`` pads with inactive slots
-        (``bucket_capacity(n)`` if ``capacity="bucket"``).
+        Defaults: opacity 0.5 (logit 0), gray color, no floor labels (``floor``: booleans or 0/1,
+        one per Gaussian). ``capacity`` pads with inactive slots (``bucket_capacity(n)`` if
+        ``capacity="bucket"``).
         """
         means = np.asarray(means, dtype=float)
         n = means.shape[0]
@@ -136,6 +147,11 @@ class Gaussians(eqx.Module):
         rgb = np.full((n, 3), 0.5) if rgb is None else np.broadcast_to(np.asarray(rgb, dtype=float), (n, 3))
         dtype = dtype or jnp.result_type(float)
         g = cls(*(device_array(np.asarray(x, dtype)) for x in (means, np.log(sigmas), logits, rgb)))
+        if floor is not None:
+            labels = np.broadcast_to(np.asarray(floor), (n,))
+            if not np.all((labels == 0) | (labels == 1)):
+                raise ValueError("Gaussians.create: floor labels must be booleans or 0/1")
+            g = dataclasses.replace(g, floor=device_array(labels.astype(dtype)))
         if capacity is not None:
             g = g.with_capacity(bucket_capacity(n) if capacity == "bucket" else int(capacity))
         return g
@@ -179,6 +195,13 @@ class Gaussians(eqx.Module):
     def active_bool(self) -> Bool[Array, " n"]:
         """Boolean active mask."""
         return self.mask > 0.5
+
+    @property
+    def floor_bool(self) -> Bool[Array, " n"]:
+        """Boolean floor labels, gradient stopped (all False when the map is unlabelled)."""
+        if self.floor is None:
+            return jnp.zeros(self.means.shape[:1], bool)
+        return jax.lax.stop_gradient(self.floor) > 0.5
 
     @property
     def num_active(self) -> int:
@@ -240,6 +263,7 @@ class Gaussians(eqx.Module):
             padded(mask, 0.0),
             padded(self.log_scales_xyz, 0.0),
             padded(self.quats, [1.0, 0.0, 0.0, 0.0]),
+            padded(self.floor, 0.0),
         )
 
     def _active_slots(self) -> np.ndarray:
@@ -259,7 +283,14 @@ class Gaussians(eqx.Module):
             None,
             take(self.log_scales_xyz),
             take(self.quats),
+            take(self.floor),
         )
+
+    def _labelled(self) -> "Gaussians":
+        """This concrete map with floor labels (all 0 where it had none)."""
+        if self.floor is not None:
+            return self
+        return dataclasses.replace(self, floor=device_array(np.zeros(self.capacity, self.dtype)))
 
     def compact(self, *, min_capacity: int = MIN_CAPACITY) -> "Gaussians":
         """Move the active Gaussians to the front, in order, into the smallest fitting bucket."""
@@ -270,7 +301,8 @@ class Gaussians(eqx.Module):
         """Add ``other``'s active Gaussians after this scene's active ones (capacity in buckets).
 
         The capacity only changes when the active count crosses a bucket, so jit-compiled
-        consumers are retraced only a few times over a whole mapping run.
+        consumers are retraced only a few times over a whole mapping run. When only one of the
+        two carries floor labels, the other's Gaussians are appended as not floor.
         """
         if self.is_anisotropic != other.is_anisotropic:
             raise ValueError("append: cannot mix isotropic and anisotropic scenes")
@@ -281,11 +313,13 @@ class Gaussians(eqx.Module):
         capacity = max(self.capacity, bucket_capacity(total, min_capacity=min_capacity))
 
         mine, theirs = self._select(a), other._select(b)
+        if (mine.floor is None) != (theirs.floor is None):
+            mine, theirs = mine._labelled(), theirs._labelled()
         merged = jax.tree.map(lambda x, y: device_array(np.concatenate([np.asarray(x), np.asarray(y)])), mine, theirs)
         return merged.with_capacity(capacity)
 
     def prune(self, keep) -> "Gaussians":
-        """Deactivate the slots where ``keep`` is False (no resizing; see :meth:`compact`)."""
+        """Deactivate the slots where ``keep`` is False (no resizing; see :meth:`compact`); floor labels stay."""
         keep = jnp.asarray(keep)
         if keep.shape != (self.capacity,):
             raise ValueError(f"prune: keep must have shape ({self.capacity},), got {keep.shape}")

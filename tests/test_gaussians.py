@@ -125,3 +125,51 @@ def test_dtype_is_kept(dtype):
     g = Gaussians.create(np.zeros((3, 3)), 0.1, dtype=dtype).with_capacity(1024)
     assert g.dtype == dtype and g.mask.dtype == dtype
     assert g.astype(jnp.float32).dtype == jnp.float32
+
+
+# ----------------------------------------------------------------------------- floor labels
+
+
+def test_floor_labels_follow_their_gaussians():
+    """Each Gaussian's label (here: center x > 0, a property of the Gaussian itself) stays with it
+    through padding (host and traced), pruning, compaction, appends and dtype casts."""
+    rng = np.random.default_rng(7)
+    means = rng.normal(size=(40, 3))
+
+    def labelled(g):  # the reference: a Gaussian's label is read off its own center
+        return np.asarray(g.means)[:, 0] > 0
+
+    g = Gaussians.create(means, 0.05, floor=means[:, 0] > 0)
+    assert g.floor.dtype == g.dtype and np.array_equal(np.asarray(g.floor_bool), labelled(g))
+    padded = g.with_capacity(64)
+    assert not np.asarray(padded.floor_bool)[40:].any()
+    traced = jax.jit(lambda g: g.with_capacity(64))(g)
+    np.testing.assert_array_equal(np.asarray(traced.floor), np.asarray(padded.floor))
+    kept = padded.prune(np.arange(64) % 3 > 0).compact()
+    act = np.asarray(kept.active_bool)
+    np.testing.assert_array_equal(np.asarray(kept.floor_bool)[act], labelled(kept)[act])
+    # appending an unlabelled scene labels its Gaussians not floor, either way round
+    other, n = scene(30, 8), kept.num_active
+    after = kept.append(other)
+    np.testing.assert_array_equal(np.asarray(after.floor_bool)[: n + 30], np.r_[labelled(after)[:n], np.zeros(30, bool)])
+    before = other.append(kept)
+    np.testing.assert_array_equal(np.asarray(before.floor_bool)[: n + 30], np.r_[np.zeros(30, bool), labelled(before)[30 : n + 30]])
+    assert other.floor is None and not np.asarray(other.floor_bool).any()
+    np.testing.assert_array_equal(np.asarray(kept.astype(jnp.float32).floor_bool), np.asarray(kept.floor_bool))
+    with pytest.raises(ValueError, match="floor labels"):
+        Gaussians.create(means, 0.05, floor=np.full(40, 0.5))
+    with pytest.raises(ValueError, match="floor must have shape"):
+        Gaussians(g.means, g.log_scales, g.logit_opacities, g.rgb, floor=jnp.zeros(3))
+
+
+def test_grad_and_adam_leave_the_floor_labels_alone():
+    g = Gaussians.create(np.random.default_rng(1).normal(size=(8, 3)), 0.05, floor=np.arange(8) % 2).with_capacity(16)
+
+    def loss(g):  # a loss that reads the labels: their gradient is still stopped
+        return jnp.sum((g.means**2).sum(1) * g.mask * (1.0 + g.floor_bool))
+
+    grads = jax.grad(loss)(g)
+    assert float(jnp.abs(grads.floor).max()) == 0.0
+    opt = optax.adam(1e-2)
+    updates, _ = opt.update(grads, opt.init(g), g)
+    np.testing.assert_array_equal(np.asarray(optax.apply_updates(g, updates).floor), np.asarray(g.floor))
