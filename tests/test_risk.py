@@ -575,3 +575,29 @@ def test_bad_input_under_jit_is_caught_at_run_time():
     g = jax.jit(lambda e: risk.avar(1.0, 0.1, e))
     with pytest.raises(Exception, match="eps"):
         jax.block_until_ready(g(1.5))
+
+
+def test_obstacle_mask_leaves_floor_labelled_gaussians_out_whatever_their_height():
+    """A labelled floor splat lifted above the margin (up to 1 m) is no obstacle while the floor rule
+    is on; the height rule still covers the unlabelled ones; no floor rule, no exclusion. Reference:
+    the rule written per Gaussian."""
+    rng = np.random.default_rng(12)
+    n = 200
+    z = np.concatenate([rng.uniform(-0.02, 0.05, 50), rng.uniform(0.051, 1.0, 150)])
+    means = np.column_stack([rng.uniform(0, 4, n), rng.uniform(0, 4, n), z])
+    labels = rng.random(n) < 0.4
+    opac = rng.uniform(0.01, 0.99, n)
+    g = Gaussians.create(means, 0.03, opac, floor=labels, capacity=256, dtype=np.float64).prune(np.arange(256) % 7 > 0)
+    active = np.asarray(g.active_bool)[:n]
+    assert (labels & (z > 0.05) & active).sum() > 40  # lifted floor splats: the case the labels are for
+    for floor_height, min_opacity in ((0.0, 0.0), (0.0, 0.3), (-0.01, 0.0), (None, 0.3)):
+        got = np.asarray(risk.obstacle_mask(g, floor_height, min_opacity=min_opacity))
+        want = np.zeros(256, bool)
+        for i in range(n):
+            floor = floor_height is not None and (z[i] <= floor_height + 0.05 or labels[i])
+            want[i] = active[i] and opac[i] >= min_opacity and not floor
+        np.testing.assert_array_equal(got, want)
+    unlabelled = Gaussians(g.means, g.log_scales, g.logit_opacities, g.rgb, g.active)
+    height_only = np.asarray(risk.obstacle_mask(unlabelled, 0.0))
+    assert (height_only & np.asarray(g.floor_bool)).sum() > 40  # the labels are what leaves those out
+    np.testing.assert_array_equal(np.asarray(risk.obstacle_mask(means, 0.0)), z > 0.05)  # bare means: height alone

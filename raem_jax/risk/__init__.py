@@ -253,17 +253,38 @@ def obstacle_mask(
     margin: ArrayLike = 0.05,
     min_opacity: ArrayLike = 0.0,
 ) -> Bool[Array, " n"]:
-    """Obstacle Gaussians: active, center z > floor_height + margin, opacity >= min_opacity.
+    """The obstacle Gaussians: the ones that count in the risk and in the RaEM mask.
 
-    ``floor_height=None`` turns the floor rule off. Given bare means (no opacities, all active),
-    ``min_opacity`` must be 0.
+    Gaussian i is an obstacle when it is active, ``opacity_i >= min_opacity`` and, with the floor
+    rule on (``floor_height`` not None), it is not floor:
+
+        obstacle_i = active_i and o_i >= min_opacity and z_i > floor_height + margin and not floor_i
+
+    ``floor_i`` is the map's floor label (:attr:`Gaussians.floor`, set by the mapper from the
+    surface the Gaussian's pixel saw; ``docs/mapping.md``, "Floor labels"), so a floor splat that
+    fitting lifted above the margin stays out; the height rule still covers unlabelled maps and
+    splats at floor level. ``floor_height=None`` turns both off (aerial paths).
+
+    **Arguments:**
+
+    - `gaussians_or_means`: a :class:`Gaussians` (its active mask, opacities and floor labels
+      are read) or bare (N, 3) means (all active, unlabelled; ``min_opacity`` must then be 0).
+    - `floor_height`: the floor's z (m), or None for no floor rule.
+    - `margin`: how far above the floor a center still counts as floor (m, >= 0).
+    - `min_opacity`: the least opacity of an obstacle.
+
+    **Returns:**
+
+    A boolean (N,) mask.
     """
     fn = "obstacle_mask"
+    labels = None
     if isinstance(gaussians_or_means, Gaussians):
         g = gaussians_or_means
         m = check_points(fn, "gaussians.means", g.means)
         keep = g.active_bool
         keep = opacity_filter(fn, keep, g.opacities, min_opacity, m.shape[0], g.dtype)
+        labels = None if g.floor is None else g.floor_bool
     else:
         m = check_points(fn, "means", gaussians_or_means)
         keep = opacity_filter(fn, jnp.ones((m.shape[0],), bool), None, min_opacity, m.shape[0], None)
@@ -273,7 +294,8 @@ def obstacle_mask(
     fh = check_finite(fn, "floor_height", check_scalar(fn, "floor_height", real_array(fn, "floor_height", floor_height)))
     mg = check_finite(fn, "margin", check_scalar(fn, "margin", real_array(fn, "margin", margin)))
     mg = check_values(fn, "margin", mg, lambda xp, a: a < 0, "must be non-negative")
-    return keep & (as_dtype(m, dt)[:, 2] > as_dtype(fh, dt) + as_dtype(mg, dt))
+    keep = keep & (as_dtype(m, dt)[:, 2] > as_dtype(fh, dt) + as_dtype(mg, dt))
+    return keep if labels is None else keep & ~labels
 
 
 def masking_radius(alpha: Real[ArrayLike, "*k"] | NestedList, beta1: ArrayLike = 0.2, beta2: ArrayLike = 1.0) -> Float[Array, "*k"]:
