@@ -9,7 +9,9 @@ and the colour as the degree-0 spherical-harmonic coefficient ``f_dc = (rgb - 0.
 Export writes SH degree 0 (no ``f_rest``), zero normals, and only the active Gaussians, in
 binary little-endian, atomically (a temporary file in the same folder, then a rename), so a
 reader never sees a half-written file. The bytes equal what ``plyfile`` writes for the same
-array, which common splat viewers open.
+array, which common splat viewers open. A map with floor labels (:attr:`raem_jax.Gaussians.floor`)
+gets one more float32 property, ``floor`` (1 floor, 0 not), after ``rot_3``: viewers skip it as
+they skip any extra property, and :func:`load_ply` reads it back.
 
 Import reads binary little/big-endian and ascii files of SH degree 0 to 3, with extra
 properties, any property order, any numeric property types, and other elements before or after
@@ -40,7 +42,7 @@ from jaxtyping import Float
 from ._checks import MissingFileError, atomic_write
 from .gaussians import Gaussians
 
-__all__ = ["SH_C0", "PLY_PROPERTIES", "save_ply", "load_ply"]
+__all__ = ["SH_C0", "PLY_PROPERTIES", "FLOOR_PROPERTY", "save_ply", "load_ply"]
 
 #: Degree-0 real spherical-harmonic constant, 1 / (2 sqrt(pi)).
 SH_C0 = 0.28209479177387814
@@ -50,6 +52,9 @@ PLY_PROPERTIES = (
     "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
     "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
 )  # fmt: skip
+
+#: The extra vertex property of a labelled map's floor Gaussians (1 floor, 0 not).
+FLOOR_PROPERTY = "floor"
 
 #: Vertex properties :func:`load_ply` requires.
 _REQUIRED = ("x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
@@ -72,7 +77,6 @@ def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
     """Write the active Gaussians to ``path`` in the reference 3DGS PLY layout (SH degree 0)."""
     keep = np.asarray(gaussians.active_bool)
     n = int(keep.sum())
-    data = np.zeros(n, dtype=[(name, "<f4") for name in PLY_PROPERTIES])
     means = np.asarray(gaussians.means, np.float64)[keep]
     f_dc = (np.asarray(gaussians.rgb, np.float64)[keep] - 0.5) / SH_C0
     if gaussians.is_anisotropic:
@@ -88,6 +92,11 @@ def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
         "scale_0": log_scales[:, 0], "scale_1": log_scales[:, 1], "scale_2": log_scales[:, 2],
         "rot_0": quats[:, 0], "rot_1": quats[:, 1], "rot_2": quats[:, 2], "rot_3": quats[:, 3],
     }  # fmt: skip
+    names = PLY_PROPERTIES
+    if gaussians.floor is not None:
+        names = names + (FLOOR_PROPERTY,)
+        columns[FLOOR_PROPERTY] = np.asarray(gaussians.floor_bool)[keep].astype(np.float64)
+    data = np.zeros(n, dtype=[(name, "<f4") for name in names])
     with np.errstate(over="raise"):
         try:
             for name, column in columns.items():
@@ -95,7 +104,7 @@ def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
         except FloatingPointError:
             raise ValueError(f"save_ply({os.fspath(path)!r}): {name} overflows float32") from None
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
-    header += [f"property float {name}" for name in PLY_PROPERTIES]
+    header += [f"property float {name}" for name in names]
     header += ["end_header", ""]
     payload = "\n".join(header).encode("ascii") + data.tobytes()
     try:
@@ -288,7 +297,8 @@ def load_ply(
 ) -> Gaussians:
     """Read a 3DGS PLY (any trainer, SH degree 0 to 3) into :class:`Gaussians`, all active.
 
-    ``anisotropic="auto"`` keeps the full covariance only where the file has one (see the module
+    A ``floor`` property (``save_ply``'s floor labels) becomes :attr:`Gaussians.floor` (nonzero:
+    floor); without one the map is unlabelled. ``anisotropic="auto"`` keeps the full covariance only where the file has one (see the module
     docstring); ``True`` always keeps it, ``False`` always drops it (mean log scale). ``dtype``
     defaults to the default float (float64 with x64 enabled).
     """
@@ -315,6 +325,11 @@ def load_ply(
     quats = np.where(np.abs(norms - 1.0) <= 4 * _F32_EPS, quats, quats / norms)
     if anisotropic == "auto":
         anisotropic = not _is_isotropic(log_scales_xyz, quats)
+    floor = None
+    if FLOOR_PROPERTY in cols:
+        if not np.all(np.isfinite(cols[FLOOR_PROPERTY])):
+            raise _fail(path, f"property {FLOOR_PROPERTY!r} has NaN or infinite values")
+        floor = (cols[FLOOR_PROPERTY] != 0).astype(np.float64)
     dtype = dtype or jnp.result_type(float)
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     return Gaussians(
@@ -325,6 +340,7 @@ def load_ply(
         None,
         cast(log_scales_xyz) if anisotropic else None,
         cast(quats) if anisotropic else None,
+        None if floor is None else cast(floor),
     )
 
 

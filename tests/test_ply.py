@@ -9,7 +9,7 @@ import pytest
 from plyfile import PlyData, PlyElement
 
 from raem_jax.gaussians import Gaussians
-from raem_jax.ply import PLY_PROPERTIES, SH_C0, load_ply, save_ply
+from raem_jax.ply import FLOOR_PROPERTY, PLY_PROPERTIES, SH_C0, load_ply, save_ply
 
 F32 = lambda x: np.asarray(x, np.float64).astype(np.float32).astype(np.float64)  # noqa: E731
 
@@ -191,6 +191,30 @@ def test_written_file_is_reference_layout(tmp_path):
     ref = tmp_path / "ref.ply"
     PlyData([PlyElement.describe(np.asarray(v.data), "vertex")]).write(str(ref))
     assert ref.read_bytes() == path.read_bytes()
+
+
+def test_floor_labels_round_trip_as_an_extra_property(tmp_path):
+    """A labelled map writes ``floor`` after the reference layout (plyfile reads it); import returns
+    the active Gaussians' labels, and an unlabelled file gives an unlabelled map."""
+    rng = np.random.default_rng(5)
+    labels = rng.random(48) < 0.5
+    g = Gaussians.create(rng.normal(size=(48, 3)), 0.02, rng.uniform(0.1, 0.9, 48), floor=labels, capacity=64)
+    keep = np.arange(64) % 5 > 0
+    g = g.prune(jnp.asarray(keep))
+    path = tmp_path / "labelled.ply"
+    save_ply(path, g)
+    v = PlyData.read(str(path))["vertex"]
+    assert tuple(p.name for p in v.properties) == PLY_PROPERTIES + (FLOOR_PROPERTY,)
+    act = np.asarray(g.active_bool)
+    np.testing.assert_array_equal(v[FLOOR_PROPERTY], np.where(labels[keep[:48]], 1.0, 0.0).astype(np.float32))
+    back = load_ply(path)
+    np.testing.assert_array_equal(np.asarray(back.floor_bool), np.asarray(g.floor_bool)[act])
+    np.testing.assert_array_equal(np.asarray(back.means), F32(np.asarray(g.means)[act]))
+    save_ply(tmp_path / "again.ply", back)
+    assert (tmp_path / "again.ply").read_bytes() == path.read_bytes()
+    plain = tmp_path / "plain.ply"
+    save_ply(plain, Gaussians(g.means, g.log_scales, g.logit_opacities, g.rgb, g.active))
+    assert load_ply(plain).floor is None
 
 
 @pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
