@@ -331,6 +331,7 @@ def test_deterministic_and_resumable(tmp_path):
         full.add_frame(f)
     again = fit_views(frames, SMALL, seed=3)
     assert _same(full.gaussians, again)
+    assert full.gaussians.floor is None  # no floor height, no labels
 
     part = Mapper(SMALL, seed=3)
     for f in frames[:2]:
@@ -471,6 +472,80 @@ def test_config_from_toml_is_strict():
     assert (defaults.silhouette_threshold, defaults.depth_error_factor, defaults.min_opacity, defaults.adam_eps) == (0.5, 50.0, 0.005, 1e-15)
 
 
+def test_densify_cap_and_refinement_settings():
+    """The defaults (cap 0.1 m, refinement on), the TOML spelling of SplaTAM's plain uncapped rule, and
+    the one-line errors naming the key."""
+    from raem_jax.config import dump_config
+
+    defaults = MappingConfig()
+    assert (defaults.depth_error_cap, defaults.densify_cap, defaults.refine, defaults.refine_factor) == (0.1, 0.1, "supersede", 2.0)
+    old = load_config(MappingConfig, 'depth_error_cap = "off"\nrefine = "off"\n')
+    assert old.densify_cap is None and old.refine == "off"
+    assert load_config(MappingConfig, dump_config(old)) == old  # the resolved config, written and read back
+    assert MappingConfig(depth_error_cap=None) == MappingConfig(depth_error_cap=float("inf")) == dataclasses.replace(old, refine="supersede")
+    assert load_config(MappingConfig, "depth_error_cap = 0.25\n").densify_cap == 0.25
+    for text, key in (("refine_factor = 1.0", "refine_factor must be a finite number > 1"),
+                      ("refine_factor = 0.5", "refine_factor"),
+                      ('refine = "always"', "refine"),
+                      ('depth_error_cap = "none"', "depth_error_cap"),
+                      ("depth_error_cap = -0.1", "depth_error_cap"),
+                      ("floor_tolerance = 0.0", "floor_tolerance"),
+                      ("floor_max_tilt_deg = 90.0", "floor_max_tilt_deg")):
+        with pytest.raises(ConfigError, match=key) as info:
+            load_config(MappingConfig, text + "\n")
+        assert "\n" not in str(info.value)
+
+
+def _plane_gaussians(rng, n, cam, plane_z):
+    """Centers around the plane z = plane_z, spread beyond the camera's image, sigmas from 1 to 40 cm."""
+    origins, dirs = (np.asarray(x, np.float64) for x in cam.pixel_rays(normalize=False))
+    h, w = cam.height, cam.width
+    u, v = rng.uniform(-0.15 * w, 1.15 * w, n), rng.uniform(-0.15 * h, 1.15 * h, n)
+    iu, iv = np.clip(u.astype(int), 0, w - 1), np.clip(v.astype(int), 0, h - 1)
+    t = (plane_z - origins[iv, iu, 2]) / dirs[iv, iu, 2]
+    means = origins[iv, iu] + t[:, None] * dirs[iv, iu]
+    means[:, 2] += rng.uniform(-0.4, 0.4, n)
+    return Gaussians.create(means, np.exp(rng.uniform(np.log(0.01), np.log(0.4), n)), capacity=n + 24, dtype=jnp.float64)
+
+
+@pytest.mark.parametrize("rule", ["supersede", "naive"])
+def test_superseded_by_matches_the_rule_written_per_gaussian(rule):
+    """A tilted view of the plane z = 3: the rule of ``mapping.refine`` per Gaussian, with the plane's
+    analytic normal (+z) and the pinhole projection written out, as the reference."""
+    from raem_jax.mapping import superseded_by
+
+    frame = _plane_frame([0.6, -0.4, 0.5], size=48)
+    cam = frame.camera
+    g = _plane_gaussians(np.random.default_rng(3), 1000, cam, 3.0).prune(np.arange(1024) % 9 > 0)
+    got = superseded_by(g, frame, rule=rule, factor=2.0)
+    w2c = np.asarray(cam.w2c, np.float64)
+    f = float(cam.fx)
+    means, sigmas, active = np.asarray(g.means, np.float64), np.asarray(g.sigmas, np.float64), np.asarray(g.active_bool)
+    want = np.zeros(g.capacity, bool)
+    for i in range(g.capacity):
+        x, y, z = w2c[:3, :3] @ means[i] + w2c[:3, 3]
+        if not active[i] or z <= cam.near:
+            continue
+        u, v, r = f * x / z + float(cam.cx), f * y / z + float(cam.cy), 3.0 * f * sigmas[i] / z
+        if rule == "naive":
+            inside = 0 <= u < 48 and 0 <= v < 48
+        else:
+            inside = r <= u <= 48 - r and r <= v <= 48 - r
+        if not inside:
+            continue
+        d = float(frame.depth[int(v), int(u)])
+        gap = abs(z - d) if rule == "naive" else abs(means[i, 2] - 3.0)
+        want[i] = d > 0 and sigmas[i] > 2.0 * d / f and gap <= 2.0 * sigmas[i]
+    assert 40 < want.sum() < active.sum() - 300  # superseded and kept ones of every kind
+    np.testing.assert_array_equal(got, want)
+    if rule == "supersede":  # on the plane, the naive rule also drops the Gaussians only partly in view
+        on_plane = np.abs(means[:, 2] - 3.0) < 0.05
+        assert (superseded_by(g, frame, rule="naive", factor=2.0) & ~got & on_plane).sum() > 10
+    assert not superseded_by(g, frame, rule="off").any()
+    with pytest.raises(ValueError, match="factor"):
+        superseded_by(g, frame, factor=1.0)
+
+
 # ----------------------------------------------------------------------------- quality and surface sampling
 
 
@@ -574,7 +649,172 @@ def test_view_quality_against_numpy():
             np.testing.assert_allclose(q.psnr, -10 * np.log10(np.mean((rgb[s] - rgb8[s] / 255.0) ** 2)), rtol=1e-5)
             np.testing.assert_allclose(q.depth_l1, np.mean(np.abs(depth - observed)[valid]), rtol=1e-4)
             np.testing.assert_allclose(q.expected_depth_l1, np.mean(np.abs(depth / np.maximum(sil, 1e-12) - observed)[valid]), rtol=1e-4)
+            np.testing.assert_allclose(q.relative_depth_l1, np.mean(np.abs(depth - observed)[valid] / observed[valid]), rtol=1e-4)
     empty = view_quality(g, frame, where=np.zeros((24, 24), bool))
-    assert empty.color_pixels == empty.depth_pixels == 0 and np.isnan(empty.psnr) and np.isnan(empty.depth_l1)
+    assert empty.color_pixels == empty.depth_pixels == 0 and np.isnan(empty.psnr) and np.isnan(empty.depth_l1) and np.isnan(empty.relative_depth_l1)
     with pytest.raises(ValueError, match="where must have the frame's shape"):
         view_quality(g, frame, where=np.ones((3, 3), bool))
+
+
+# ----------------------------------------------------------------------------- floor labels
+
+#: Low cameras looking across the floor of the procedural ``default`` room: the far floor is seen
+#: at grazing angles (incidence down to a few degrees).
+GRAZING = [([0.6, 0.5, 0.35], [3.6, 3.2, 0.0]), ([3.6, 2.0, 0.25], [0.3, 2.2, 0.0]), ([2.0, 3.6, 0.4], [2.2, 0.2, 0.05])]
+
+
+@pytest.fixture(scope="module")
+def grazing_frames():
+    from raem_jax.groundtruth import RGBDRenderer
+    from raem_jax.scenes import procedural
+
+    scene = procedural("default")
+    cams = [look_at(eye, target, width=64, height=64) for eye, target in GRAZING]
+    with RGBDRenderer(scene) as gt:
+        return scene, [Frame(*gt.render(c), c) for c in cams]
+
+
+def _ray_floor(scene, camera):
+    """Independent reference: whether each pixel's center ray first hits one of the mesh's floor faces."""
+    from raem_jax.scenes.geometry import first_hits
+
+    origins, dirs = (np.asarray(x, np.float64).reshape(-1, 3) for x in camera.pixel_rays(normalize=False))
+    _, face = first_hits(scene.mesh, origins, dirs)
+    floor = (face >= 0) & scene.floor_faces()[np.maximum(face, 0)]
+    return floor.reshape(camera.height, camera.width)
+
+
+def _edge(classes):
+    """Pixels whose 3 x 3 neighbourhood (clipped at the border) holds both classes."""
+    h, w = classes.shape
+    pad = np.pad(classes, 1, mode="edge")
+    near = np.stack([pad[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    return near.any(0) & ~near.all(0)
+
+
+def test_floor_pixels_are_the_pixels_whose_rays_hit_floor_faces(grazing_frames):
+    """The label from depth (at the floor's height, facing up) against ray casting the mesh, on a
+    floor seen at grazing angles; they may differ only at edge pixels (a neighbour of the other class)."""
+    from raem_jax.mapping import floor_pixels
+
+    scene, frames = grazing_frames
+    for frame in frames:
+        got = floor_pixels(frame, scene.floor_height)
+        want = _ray_floor(scene, frame.camera)
+        assert want.sum() > 1500 and (~want & (frame.depth > 0)).sum() > 800  # floor and obstacles in view
+        differ = got != want
+        assert not (differ & ~_edge(want)).any()
+        assert differ.sum() <= 0.01 * want.sum()
+    # grazing: the far floor is seen within 10 degrees of the surface
+    rays = np.asarray(frames[0].camera.pixel_rays()[1], np.float64)
+    assert (np.abs(rays[..., 2])[_ray_floor(scene, frames[0].camera)] < np.sin(np.deg2rad(10))).sum() > 100
+    # the tolerance and the tilt: a floor 10 cm off is not floor; obstacles' sides at floor height
+    # are floor only once the tilt admits vertical normals
+    assert not floor_pixels(frames[0], scene.floor_height + 0.1, tolerance=0.05).any()
+    assert floor_pixels(frames[0], scene.floor_height, max_tilt_deg=89.0).sum() > floor_pixels(frames[0], scene.floor_height).sum()
+    with pytest.raises(ValueError, match="tolerance"):
+        floor_pixels(frames[0], 0.0, tolerance=-1.0)
+
+
+@pytest.fixture(scope="module")
+def floor_mapper(grazing_frames):
+    """The grazing views mapped with the defaults and the scene's floor height, 60 iterations each."""
+    scene, frames = grazing_frames
+    mapper = Mapper(MappingConfig(), seed=0, floor_height=scene.floor_height)
+    for frame in frames:
+        mapper.add_frame(frame)
+    return mapper
+
+
+def test_floor_labels_keep_floor_splats_out_of_the_risk_after_fitting(floor_mapper, grazing_frames, tmp_path):
+    """After 60 iterations per grazing view: no floor-labelled Gaussian is an obstacle, whatever its
+    center's height; the Gaussians near the floor and away from obstacles are labelled; those on
+    obstacles are not. The labels survive save / restore and the PLY round trip."""
+    from raem_jax import risk
+    from raem_jax.groundtruth import surface_distance
+    from raem_jax.ply import load_ply, save_ply
+
+    scene, _ = grazing_frames
+    g = floor_mapper.gaussians
+    active, floor = np.asarray(g.active_bool), np.asarray(g.floor_bool)
+    means = np.asarray(g.means, np.float64)
+    obstacles = np.asarray(risk.obstacle_mask(g, scene.floor_height))
+    assert floor[active].sum() > 3000 and not (floor & obstacles).any()
+    # labelled splats that the height rule alone would count: lift them 0.2 m, still no obstacle
+    lifted = dataclasses.replace(g, means=g.means + jnp.asarray(np.where(floor[:, None], [0.0, 0.0, 0.2], 0.0), g.dtype))
+    assert not (np.asarray(lifted.floor_bool) & np.asarray(risk.obstacle_mask(lifted, scene.floor_height))).any()
+    assert np.asarray(risk.obstacle_mask(lifted, None))[floor & active].all()  # no floor rule: every one counts
+    clearance = surface_distance(scene, means)  # to the obstacles (the mesh without its floor faces)
+    low = active & (np.abs(means[:, 2] - scene.floor_height) < 0.03) & (clearance > 0.08)
+    assert low.sum() > 3000 and floor[low].mean() > 0.999  # all but edge pixels' Gaussians (measured: 1 of 4,600)
+    on_obstacles = active & (clearance < 0.02) & (means[:, 2] > scene.floor_height + 0.1)
+    assert on_obstacles.sum() > 500 and not floor[on_obstacles].any()
+    assert np.abs(means[floor & active, 2] - scene.floor_height).max() < 0.05 + 0.06  # tolerance + 3 views' drift
+    floor_mapper.save(tmp_path / "floor.npz")
+    back = Mapper.restore(tmp_path / "floor.npz")
+    assert back.floor_height == scene.floor_height and _same(back.gaussians, g)
+    save_ply(tmp_path / "floor.ply", g)
+    np.testing.assert_array_equal(np.asarray(load_ply(tmp_path / "floor.ply").floor_bool), floor[active])
+    assert Mapper(SMALL).floor_height is None
+
+
+# ----------------------------------------------------------------------------- refinement: a close view
+
+
+def _closeup_bench():
+    """``benchmarks/closeup_refinement.py``, whose scripted views the test and the benchmark share."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "closeup_refinement.py"
+    spec = importlib.util.spec_from_file_location("closeup_refinement", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _waypoint_w2(g, scene, k):
+    """W2 at waypoint k and the sigma of its AV@R-closest obstacle Gaussian (truth N(d_hat, 1e-3^2))."""
+    from raem_jax import metrics, risk
+    from raem_jax.groundtruth import surface_distance
+
+    _, index = risk.path_risk(scene.path, g, eps=0.1, obstacle_mask=risk.obstacle_mask(g, scene.floor_height))
+    i = int(np.asarray(index)[k])
+    mu = float(np.linalg.norm(np.asarray(g.means, np.float64)[i] - scene.path[k]))
+    sigma = float(np.asarray(g.sigmas)[i])
+    return float(metrics.w2_normal(mu, sigma, surface_distance(scene, scene.path)[k], 1e-3)), sigma
+
+
+def _closeup_case(name):
+    """A first view from 3.2 m of the obstacle nearest the critical waypoint, then one from 0.7 m,
+    128 x 128, the Mapper's defaults: the waypoint's W2 falls by half or more and its AV@R-closest
+    Gaussian is within 2 x the close view's pixel footprint."""
+    from raem_jax.groundtruth import RGBDRenderer
+    from raem_jax.scenes import procedural
+
+    scene = procedural(name)
+    k, q, far_cam, close_cam = _closeup_bench().closeup_cameras(scene, far=3.2, near=0.7, size=128)
+    assert np.linalg.norm(np.asarray(far_cam.position) - q) >= 3.0 and np.linalg.norm(np.asarray(close_cam.position) - q) < 1.0
+    with RGBDRenderer(scene) as gt:
+        far, close = (Frame(*gt.render(c), c) for c in (far_cam, close_cam))
+    mapper = Mapper(seed=0, floor_height=scene.floor_height)
+    mapper.add_frame(far)
+    w2_far, sigma_far = _waypoint_w2(mapper.gaussians, scene, k)
+    step = mapper.add_frame(close)
+    w2_close, sigma_close = _waypoint_w2(mapper.gaussians, scene, k)
+    uv, _ = close_cam.project(jnp.asarray(q))
+    u, v = (int(x) for x in np.floor(np.asarray(uv)))
+    footprint = float(close.depth[v, u]) / float(close_cam.fx)
+    assert step.superseded > 0
+    assert w2_close <= 0.5 * w2_far, (w2_far, w2_close)
+    assert sigma_close <= 2.0 * footprint < sigma_far, (sigma_far, sigma_close, footprint)
+
+
+def test_a_close_view_refines_the_critical_waypoints_estimate():
+    _closeup_case("kitchen")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n in importlib.import_module("raem_jax.scenes").suite() if n != "kitchen"])
+def test_a_close_view_refines_the_critical_waypoints_estimate_in_every_room(name):
+    _closeup_case(name)

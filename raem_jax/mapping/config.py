@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+from typing import Literal
 
 from .._checks import check_number, check_positive_int
 
@@ -17,6 +19,12 @@ class MappingConfig:
     means 1e-4, rgb 2.5e-3, logit opacity 0.05, log sigma 1e-3; the defaults here take 3x on means
     and rgb, which fitted the procedural rooms better at 60 iterations per view
     (``docs/mapping.md`` has the calibration).
+
+    SplaTAM's own densify rule is ``depth_error_cap = "off"`` with ``refine = "off"``; in TOML::
+
+        [mapping]
+        depth_error_cap = "off"   # uncapped: 50 x the median depth error, however large
+        refine = "off"            # a Gaussian keeps the size of the first view that saw it
     """
 
     #: Adam steps per captured view (0: densify only, the unfitted unprojection).
@@ -34,8 +42,22 @@ class MappingConfig:
     silhouette_threshold: float = 0.5
     #: ... or where the rendered depth is behind the observed one by more than this x the median error.
     depth_error_factor: float = 50.0
-    #: ... with that threshold capped at this many meters (None: SPEC 5's rule, uncapped).
-    depth_error_cap: float | None = None
+    #: ... with that threshold capped at this many meters; ``"off"`` (or None, or inf, read as
+    #: ``"off"``) leaves it uncapped, SplaTAM's rule (``docs/mapping.md``).
+    depth_error_cap: float | Literal["off"] | None = 0.1
+    #: Refinement, where a new view resolves a surface much finer than the map's Gaussians there:
+    #: ``"supersede"`` (the default) replaces the coarse Gaussians that the view sees whole on its
+    #: surface by Gaussians at its own footprint, ``"naive"`` drops every coarse Gaussian on the
+    #: surface it sees (shown to fail, kept for comparison), ``"off"`` is SplaTAM's plain rule
+    #: (``docs/mapping.md``, "Refinement").
+    refine: Literal["off", "naive", "supersede"] = "supersede"
+    #: A Gaussian is coarse for a view when its sigma exceeds this x the view's pixel footprint z / f.
+    refine_factor: float = 2.0
+    #: A new Gaussian is floor when its pixel's surface lies within this many meters of the floor
+    #: height (given to the :class:`~raem_jax.mapping.Mapper`) ...
+    floor_tolerance: float = 0.05
+    #: ... and its normal within this many degrees of straight up.
+    floor_max_tilt_deg: float = 30.0
     #: Prune Gaussians whose opacity falls below this after a view's fit.
     min_opacity: float = 0.005
     #: Densify from every ``stride``-th pixel in each axis (sigma scales with it); 1 = every pixel.
@@ -54,11 +76,24 @@ class MappingConfig:
             check_number(fn, name, getattr(self, name), lo=0.0, lo_open=True)
         for name in ("depth_weight", "silhouette_threshold", "depth_error_factor"):
             check_number(fn, name, getattr(self, name), lo=0.0)
-        if self.depth_error_cap is not None:
-            check_number(fn, "depth_error_cap", self.depth_error_cap, lo=0.0, lo_open=True)
+        cap = self.depth_error_cap
+        if cap is None or (isinstance(cap, float) and cap == math.inf):
+            object.__setattr__(self, "depth_error_cap", "off")  # one spelling, which TOML can write
+        elif cap != "off":
+            check_number(fn, "depth_error_cap", cap, lo=0.0, lo_open=True)
+        if self.refine not in ("off", "naive", "supersede"):
+            raise ValueError(f"{fn}: refine must be one of 'off', 'naive', 'supersede', got {self.refine!r}")
+        check_number(fn, "refine_factor", self.refine_factor, lo=1.0, lo_open=True)
+        check_number(fn, "floor_tolerance", self.floor_tolerance, lo=0.0, lo_open=True)
+        check_number(fn, "floor_max_tilt_deg", self.floor_max_tilt_deg, lo=0.0, hi=90.0, lo_open=True, hi_open=True)
         check_number(fn, "min_opacity", self.min_opacity, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
         for name in ("pair_headroom", "capacity_headroom"):
             check_number(fn, name, getattr(self, name), lo=1.0)
+
+    @property
+    def densify_cap(self) -> float | None:
+        """The cap on the densify threshold in meters, None when uncapped."""
+        return None if self.depth_error_cap == "off" else float(self.depth_error_cap)
 
     def learning_rates(self) -> dict[str, float]:
         """Adam's learning rate per trainable field of :class:`~raem_jax.Gaussians`."""

@@ -124,7 +124,7 @@ class WindowLoss(eqx.Module):
 
 
 def _labels(g: Gaussians) -> Gaussians:
-    """The field name of every leaf (optax's parameter labels); ``active`` is frozen."""
+    """The field name of every leaf (optax's parameter labels); ``active`` and ``floor`` are frozen."""
     return jax.tree_util.tree_map_with_path(lambda path, _: path[-1].name, g)
 
 
@@ -133,7 +133,7 @@ def make_solver(config: MappingConfig) -> optx.OptaxMinimiser:
     """Adam with per-parameter rates inside ``OptaxMinimiser(rtol=0, atol=0)`` (cached per config,
     so that jit-compiled steps are reused across views and mappers)."""
     transforms = {name: optax.adam(lr, eps=config.adam_eps) for name, lr in config.learning_rates().items()}
-    transforms["active"] = optax.set_to_zero()
+    transforms["active"] = transforms["floor"] = optax.set_to_zero()  # masks and labels, never trained
     adam = optax.multi_transform(transforms, _labels)
     return optx.OptaxMinimiser(adam, rtol=0.0, atol=0.0)
 

@@ -37,6 +37,7 @@ def unproject(
     mask: Bool[np.ndarray, "h w"] | None = None,
     capacity: int | str | None = None,
     dtype=None,
+    floor: Bool[np.ndarray, "h w"] | None = None,
 ) -> Gaussians:
     """One Gaussian per valid depth pixel (every ``stride``-th pixel in each axis), SPEC 5's init.
 
@@ -48,6 +49,8 @@ def unproject(
     - `stride`: keep every ``stride``-th pixel in each axis; sigma grows with it.
     - `mask`: only pixels where it is True (on the full-resolution grid).
     - `capacity`: pad the result with inactive slots (``"bucket"``: the next capacity bucket).
+    - `floor`: the pixels that see the floor (:func:`~raem_jax.mapping.floor_pixels`); the
+      Gaussians born there are labelled floor. None: the result carries no labels.
 
     **Returns:**
 
@@ -60,8 +63,9 @@ def unproject(
         raise ValueError("unproject: expected one camera, got a batch")
     if rgb.shape != (h, w, 3) or depth.shape != (h, w):
         raise ValueError(f"unproject: rgb {rgb.shape} / depth {depth.shape} do not match the camera's {h} x {w}")
-    if mask is not None and np.shape(mask) != (h, w):
-        raise ValueError(f"unproject: mask {np.shape(mask)} does not match the camera's {h} x {w}")
+    for name, m in (("mask", mask), ("floor", floor)):
+        if m is not None and np.shape(m) != (h, w):
+            raise ValueError(f"unproject: {name} {np.shape(m)} does not match the camera's {h} x {w}")
     if not (isinstance(stride, (int, np.integer)) and stride >= 1):
         raise ValueError(f"unproject: stride must be a positive integer, got {stride!r}")
     color = rgb.astype(np.float64) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
@@ -73,7 +77,8 @@ def unproject(
     uu, vv, z = uu[ok], vv[ok], z[ok]
     means = back_project(camera, uu, vv, z)
     sigmas = stride * z / (0.5 * (float(np.asarray(camera.fx)) + float(np.asarray(camera.fy))))
-    return Gaussians.create(means, sigmas, None, color[vv, uu], capacity=capacity, dtype=dtype)
+    labels = None if floor is None else np.asarray(floor, bool)[vv, uu]
+    return Gaussians.create(means, sigmas, None, color[vv, uu], capacity=capacity, dtype=dtype, floor=labels)
 
 
 def densify_mask(

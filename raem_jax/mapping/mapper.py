@@ -2,9 +2,14 @@
 
 :meth:`Mapper.add_frame` takes view ``k``:
 
+0. *refine* (``k > 0``): remove the coarse Gaussians the view supersedes
+   (:func:`~raem_jax.mapping.superseded_by`, ``config.refine``), so that step 1 refills their
+   surface at the view's own footprint;
 1. *densify*: the first view unprojects every valid depth pixel (every ``stride``-th);
    a later one adds Gaussians at the pixels of :func:`~raem_jax.mapping.densify_mask`
-   (silhouette below 0.5 or the map's depth far behind the observation) of the current map's render;
+   (silhouette below 0.5 or the map's depth far behind the observation, the threshold capped at
+   ``config.depth_error_cap``) of the current map's render; with a floor height, each new
+   Gaussian is labelled floor or not from its pixel (:func:`~raem_jax.mapping.floor_pixels`);
 2. *fit*: ``config.iterations`` Adam steps from a fresh Adam state (as SplaTAM), iteration ``i``'s
    loss over the keyframe window :func:`~raem_jax.mapping.window_views` ``(seed, k, i)``;
 3. *prune*: deactivate Gaussians with opacity below ``config.min_opacity``.
@@ -32,20 +37,27 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import MissingFileError, atomic_write
+from .._checks import MissingFileError, atomic_write, check_number
 from ..camera import Camera
-from ..config import dump_config, load_config
+from ..config import dump_config, load_config, read_toml
 from ..frames import Frame, FrameLike, camera_from_dict, camera_to_dict
 from ..gaussians import MIN_CAPACITY, Gaussians
 from ..render import pair_capacity, render
 from .config import MappingConfig
 from .fitting import NonFiniteLoss, View, fit, window_views
+from .floor import floor_pixels
 from .initialize import densify_mask, unproject
+from .refine import superseded_by
 
 __all__ = ["Mapper", "MappingError", "MappingStep", "fit_views"]
 
 FORMAT = "raem_jax.mapper"
-VERSION = 1
+VERSION = 2
+#: Version 1 files (before floor labels and refinement) ran SplaTAM's plain, uncapped rule: the
+#: settings their config text leaves out are read so that they continue as they ran.
+_VERSION_1_RULES = {"depth_error_cap": "off", "refine": "off"}
+#: The map's fields a saved mapper holds (``floor`` only when the map is labelled).
+_SAVED = ("means", "log_scales", "logit_opacities", "rgb", "active", "floor")
 #: Refits with a doubled pair table before a truncating fit is an error.
 MAX_REFITS = 4
 
@@ -56,7 +68,11 @@ class MappingError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class MappingStep:
-    """What adding one view did: the loss of every iteration, the result code, Gaussians added and pruned."""
+    """What adding one view did: the loss of every iteration, the result code, Gaussians added and removed.
+
+    ``superseded`` counts the coarse Gaussians the view's refinement removed before it densified
+    (``docs/mapping.md``, "Refinement"), ``pruned`` those the prune after the fit removed.
+    """
 
     view: int
     losses: tuple[float, ...]
@@ -67,6 +83,7 @@ class MappingStep:
     capacity: int
     pair_capacity: int
     wall_s: float
+    superseded: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready fields."""
@@ -119,16 +136,25 @@ class Mapper:
     - `seed`: seeds the keyframe windows; the same frames, config and seed give bitwise the same map
       on the CPU.
     - `dtype`: the map's floating dtype (JAX's default float when None).
+    - `floor_height`: the floor's z in the world frame (m), as the scene gives it. Each new
+      Gaussian is then labelled floor or not from the surface its pixel saw
+      (:func:`~raem_jax.mapping.floor_pixels` with ``config.floor_tolerance`` and
+      ``config.floor_max_tilt_deg``; :attr:`Gaussians.floor`), and the risk leaves the labelled
+      ones out (:func:`raem_jax.risk.obstacle_mask`). None (the default): no labels, for maps
+      without a floor rule (aerial paths).
     """
 
-    def __init__(self, config: MappingConfig | None = None, seed: int = 0, *, dtype=None):
+    def __init__(self, config: MappingConfig | None = None, seed: int = 0, *, dtype=None, floor_height: float | None = None):
         config = MappingConfig() if config is None else config
         if not isinstance(config, MappingConfig):
             raise TypeError(f"Mapper: config must be a MappingConfig, got {type(config).__name__}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"Mapper: seed must be a non-negative integer, got {seed!r}")
+        if floor_height is not None:
+            floor_height = check_number("Mapper", "floor_height", floor_height)
         self.config = config
         self.seed = int(seed)
+        self.floor_height = floor_height
         self.dtype = jnp.dtype(dtype or jnp.result_type(float))
         self._gaussians = Gaussians.empty(MIN_CAPACITY, dtype=self.dtype)
         self._frames: list[Frame] = []
@@ -157,24 +183,34 @@ class Mapper:
         return View(frame.camera, jnp.asarray(frame.rgb, self.dtype) / 255.0, depth, (depth > 0).astype(self.dtype))
 
     # ------------------------------------------------------------------ one view
-    def _densify(self, frame: Frame) -> Gaussians:
+    def _densify(self, frame: Frame) -> tuple[Gaussians, int, int]:
+        """The map with this view's new Gaussians (after refinement's removals), and how many of each."""
         cfg, g = self.config, self._gaussians
+        superseded = 0
         if not self._frames:
             mask = None
         else:
+            if cfg.refine != "off":
+                drop = superseded_by(g, frame, rule=cfg.refine, factor=cfg.refine_factor)
+                superseded = int(drop.sum())
+                if superseded:
+                    g = g.prune(~drop)
             # the bucket's pair table when it holds this view's pairs (one compiled render per
             # bucket; a complete render does not depend on the table's size), else the view's own
             cap = max(self._pair_capacity.get(g.capacity, 0), pair_capacity(g, frame.camera))
             out = render(g, frame.camera, pair_capacity=cap)
             mask = densify_mask(np.asarray(out.silhouette), np.asarray(out.depth), frame.depth,
                                 silhouette_threshold=cfg.silhouette_threshold, depth_error_factor=cfg.depth_error_factor,
-                                depth_error_cap=cfg.depth_error_cap)
-        new = unproject(frame.rgb, frame.depth, frame.camera, stride=cfg.stride, mask=mask, dtype=self.dtype)
+                                depth_error_cap=cfg.densify_cap)
+        floor = None
+        if self.floor_height is not None:
+            floor = floor_pixels(frame, self.floor_height, tolerance=cfg.floor_tolerance, max_tilt_deg=cfg.floor_max_tilt_deg)
+        new = unproject(frame.rgb, frame.depth, frame.camera, stride=cfg.stride, mask=mask, dtype=self.dtype, floor=floor)
         if new.capacity == 0:
-            return g
+            return g, 0, superseded
         total = int(np.asarray(g.active_bool).sum()) + new.capacity
         grow = total > g.capacity  # a new bucket: leave room for the next views (one compile fewer)
-        return g.append(new, min_capacity=math.ceil(total * cfg.capacity_headroom) if grow else MIN_CAPACITY)
+        return g.append(new, min_capacity=math.ceil(total * cfg.capacity_headroom) if grow else MIN_CAPACITY), new.capacity, superseded
 
     def add_frame(self, frame: FrameLike, *, on_iteration: Callable[[int, float], None] | None = None) -> MappingStep:
         """Densify from ``frame``, fit the map for ``config.iterations`` steps, prune; the step's record.
@@ -186,8 +222,7 @@ class Mapper:
         k = len(self._frames)
         frame = _check_frame(frame, k, self._frames[0] if self._frames else None)
         cfg = self.config
-        before = int(np.asarray(self._gaussians.active_bool).sum())
-        g = self._densify(frame)
+        g, added, superseded = self._densify(frame)
         after_densify = int(np.asarray(g.active_bool).sum())
         views = self._views + [self._view(frame)]
         # counted view by view: one compiled count per bucket, whatever the number of views
@@ -214,12 +249,13 @@ class Mapper:
             view=k,
             losses=result.losses,
             result=result.result,
-            added=after_densify - before,
+            added=added,
             pruned=after_densify - active,
             num_gaussians=active,
             capacity=fitted.capacity,
             pair_capacity=cap,
             wall_s=time.perf_counter() - t0,
+            superseded=superseded,
         )
         self._gaussians = fitted
         self._frames.append(frame)
@@ -239,13 +275,15 @@ class Mapper:
             "config": dump_config(self.config),
             "seed": self.seed,
             "dtype": self.dtype.name,
+            "floor_height": self.floor_height,
             "cameras": [camera_to_dict(f.camera) for f in self._frames],
             "steps": [s.to_dict() for s in self._steps],
             "pair_capacity": {str(c): p for c, p in self._pair_capacity.items()},
         }
         arrays = {"meta": np.array(json.dumps(meta))}
-        for name in ("means", "log_scales", "logit_opacities", "rgb", "active"):
-            arrays[f"g_{name}"] = np.asarray(getattr(g, name))
+        for name in _SAVED:
+            if getattr(g, name) is not None:
+                arrays[f"g_{name}"] = np.asarray(getattr(g, name))
         for i, f in enumerate(self._frames):
             arrays[f"rgb_{i}"], arrays[f"depth_{i}"] = f.rgb, f.depth
         try:
@@ -265,10 +303,14 @@ class Mapper:
             meta = json.loads(str(arrays["meta"]))
         except (OSError, ValueError, KeyError) as e:
             raise MappingError(f"Mapper.restore: {path} is not a saved mapper ({e})") from None
-        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise MappingError(f"Mapper.restore: {path} is not a {FORMAT} file of version {VERSION}")
-        mapper = cls(load_config(MappingConfig, meta["config"]), meta["seed"], dtype=meta["dtype"])
-        mapper._gaussians = Gaussians(*(jnp.asarray(arrays[f"g_{n}"]) for n in ("means", "log_scales", "logit_opacities", "rgb", "active")))
+        version = meta.get("version")
+        if meta.get("format") != FORMAT or version not in (1, VERSION):
+            raise MappingError(f"Mapper.restore: {path} is not a {FORMAT} file of version 1 or {VERSION}")
+        config = read_toml(meta["config"])
+        if version == 1:
+            config = {**_VERSION_1_RULES, **config}
+        mapper = cls(load_config(MappingConfig, config), meta["seed"], dtype=meta["dtype"], floor_height=meta.get("floor_height"))
+        mapper._gaussians = Gaussians(**{n: jnp.asarray(arrays[f"g_{n}"]) for n in _SAVED if f"g_{n}" in arrays})
         for i, cam in enumerate(meta["cameras"]):
             frame = Frame(arrays[f"rgb_{i}"], arrays[f"depth_{i}"], camera_from_dict(cam, source=str(path)))
             mapper._frames.append(frame)

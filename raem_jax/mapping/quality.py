@@ -41,6 +41,8 @@ class ViewQuality:
     expected_depth_l1: float
     color_pixels: int
     depth_pixels: int
+    #: Mean ``|D - depth| / depth`` over the same pixels (far surfaces' errors scale with their depth).
+    relative_depth_l1: float
 
 
 def view_quality(
@@ -63,8 +65,9 @@ def view_quality(
 
     **Returns:**
 
-    A :class:`ViewQuality`. Color counts on the selected pixels, depth on those of them with
-    observed depth. A mean over no pixel is NaN, with its pixel count 0.
+    A :class:`ViewQuality`. Color counts on the selected pixels, depth (absolute, relative to the
+    observed depth, and of the expected depth) on those of them with observed depth. A mean over
+    no pixel is NaN, with its pixel count 0.
     """
     h, w = frame.depth.shape
     select = np.ones((h, w), bool) if where is None else np.asarray(where, bool)
@@ -81,7 +84,8 @@ def view_quality(
     expected = depth / np.maximum(sil, 1e-12)
     l1 = float(np.mean(np.abs(depth - observed)[valid])) if valid.any() else float("nan")
     l1_expected = float(np.mean(np.abs(expected - observed)[valid])) if valid.any() else float("nan")
-    return ViewQuality(psnr, l1, l1_expected, int(select.sum()), int(valid.sum()))
+    relative = float(np.mean((np.abs(depth - observed) / np.where(valid, observed, 1.0))[valid])) if valid.any() else float("nan")
+    return ViewQuality(psnr, l1, l1_expected, int(select.sum()), int(valid.sum()), relative)
 
 
 def _pose(camera) -> tuple[np.ndarray, np.ndarray]:
