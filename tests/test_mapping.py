@@ -458,6 +458,27 @@ def test_restore_refuses_other_files(tmp_path):
         Mapper(SMALL).save(tmp_path / "nope" / "state.npz")
 
 
+def test_version_1_files_continue_with_the_rules_they_ran(tmp_path):
+    """A mapper file from before floor labels and refinement restores with SplaTAM's uncapped,
+    unrefined rule (what it ran), unless its config names a cap; today's files keep their config."""
+    import json
+
+    Mapper(dataclasses.replace(SMALL, refine="naive"), seed=2, floor_height=0.25).save(tmp_path / "v2.npz")
+    now = Mapper.restore(tmp_path / "v2.npz")
+    assert (now.config.refine, now.config.densify_cap, now.floor_height, now.seed) == ("naive", 0.1, 0.25, 2)
+    for extra, cap in (("", None), ("depth_error_cap = 0.2\n", 0.2)):
+        with np.load(tmp_path / "v2.npz") as data:
+            arrays = {k: data[k] for k in data.files if k != "g_floor"}
+        meta = json.loads(str(arrays["meta"]))
+        lines = [line for line in meta["config"].splitlines() if line.split(" = ")[0] not in ("depth_error_cap", "refine", "refine_factor", "floor_tolerance", "floor_max_tilt_deg")]
+        meta.update(version=1, config="\n".join(lines) + "\n" + extra)
+        del meta["floor_height"]
+        arrays["meta"] = np.array(json.dumps(meta))
+        np.savez(tmp_path / "v1.npz", **arrays)
+        old = Mapper.restore(tmp_path / "v1.npz")
+        assert (old.config.refine, old.config.densify_cap, old.floor_height, old.config.iterations) == ("off", cap, None, SMALL.iterations)
+
+
 def test_config_from_toml_is_strict():
     cfg = load_config(MappingConfig, "iterations = 30\nlr_means = 1e-3\nwindow = 2\n")
     assert (cfg.iterations, cfg.lr_means, cfg.window, cfg.depth_weight) == (30, 1e-3, 2, 0.5)
