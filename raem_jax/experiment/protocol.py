@@ -146,6 +146,12 @@ class _Run:
             self._gt.close()
             self._gt = None
 
+    def new_mapper(self) -> Mapper:
+        """An empty mapper for this run: seeded with the run's seed; with the floor rule on, it labels
+        Gaussians born on the scene's floor (``docs/mapping.md``), which the risk then leaves out."""
+        floor = self.scene.floor_height if self.config.policy.floor_rule else None
+        return Mapper(self.config.mapping, seed=self.config.seed, floor_height=floor)
+
     def stage(self, step: int) -> int:
         return 0 if step == 0 else (1 if step <= self.config.protocol.stage1_views else 2)
 
@@ -474,7 +480,7 @@ def run_experiment(
         elif stage1_from is not None:
             records = run.reuse_stage1(stage1_from)
         else:
-            run.mapper = Mapper(config.mapping, seed=config.seed)
+            run.mapper = run.new_mapper()
             record = run.initial_step()
             run.commit(record)
             records = [record]
