@@ -21,6 +21,8 @@ a bar rewritten in place on a terminal, plain lines otherwise.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 import tempfile
 import time
@@ -84,22 +86,53 @@ def _load(config_file: str, overrides: Sequence[str]):
     from .experiment import load_experiment_config
 
     p = Path(config_file)
+    if p.is_dir():
+        raise ValueError(f"config file {p} is a directory; give a TOML file, e.g. experiments/configs/quick.toml")
     if not p.is_file():
         raise ValueError(f"config file not found: {p}")
     return load_experiment_config(p, overrides)
 
 
 def _check_out(out: Path) -> None:
+    """``--out``: a directory, or a path one can create; checked by making (and removing) a folder in its nearest existing parent."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a directory")
+    base = out
+    while not base.exists() and base.parent != base:
+        base = base.parent
+    if not base.is_dir():
+        raise ValueError(f"--out {out}: {base} is not a directory")
+    try:
+        probe = tempfile.mkdtemp(prefix=".raem-probe-", dir=base)
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot write in {base} ({e.strerror or e})") from None
+    os.rmdir(probe)
+
+
+def _describe(config) -> str:
+    """One line of what a config runs: scene, view size, views per stage, candidates, iterations, policy."""
+    cap, prot = config.capture, config.protocol
+    scene = repr(config.scene.name) if config.scene.mesh is None else str(config.scene.mesh)
+    return (
+        f"scene {scene}, {cap.width} x {cap.height} views, {len(prot.initial_views) or 1} initial + {prot.stage1_views} "
+        f"stage-1 + {prot.stage2_views} stage-2 views, {prot.stage1_candidates} / {prot.stage2_candidates} candidates per "
+        f"stage-1 / stage-2 step, {config.mapping.iterations} mapping iterations per view, policy {config.policy.name}, "
+        f"seed {config.seed}"
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .experiment import run_experiment
+    from . import config as _config
+    from .experiment import ExperimentConfig, run_experiment
 
     config = _load(args.config, args.set or [])
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
     _check_out(out)
+    if _config.dump_config(config) == _config.dump_config(ExperimentConfig()):
+        head = f"raem run: {args.config}: every value is the default, the paper's full protocol (tens of minutes)"
+    else:
+        head = f"raem run: {args.config}"
+    print(f"{head}: {_describe(config)}", flush=True)
     bar = Progress(label=f"raem run {out}")
     try:
         results = run_experiment(config, out, force=args.force, stage1_from=args.stage1_from, progress=bar)
@@ -169,7 +202,20 @@ def _print_risk_rows(rows) -> None:
         print(f"{k:>3} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f} {a:12.4f} {i:>8d} {r:11.4f} {c:>7d}")
 
 
+def _check_risk_args(args: argparse.Namespace) -> None:
+    """The risk options of ``raem risk`` and ``raem demo --toy``, checked before any work."""
+    if not 0 < args.eps < 1:
+        raise ValueError(f"--eps must lie in (0, 1), got {args.eps}")
+    if not args.beta1 > 0 or not args.beta2 >= 0:
+        raise ValueError(f"--beta1 must be positive and --beta2 non-negative, got {args.beta1}, {args.beta2}")
+
+
 def _toy_demo(args: argparse.Namespace) -> int:
+    if args.set:
+        raise ValueError("--set sets keys of the quick protocol, which --toy does not run; the toy takes --eps, --beta1, --beta2 and --seed")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer, got {args.seed}")
+    _check_risk_args(args)
     g, waypoints, floor = demo_scene(args.seed)
     obstacles = obstacle_mask(g, floor)
     rows, union = _risk_table(waypoints, g.means, g.sigmas, obstacles, args.eps, args.beta1, args.beta2)
@@ -238,14 +284,16 @@ def _demo(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------ raem risk
 def _risk(args: argparse.Namespace) -> int:
     from .ply import load_ply
+    from .risk.validate import opacity_filter
     from .scenes.load import load_path, up_rotation
 
-    if not 0 < args.eps < 1:
-        raise ValueError(f"--eps must lie in (0, 1), got {args.eps}")
+    _check_risk_args(args)
     if not (np.isfinite(args.scale) and args.scale > 0):
         raise ValueError(f"--scale must be positive, got {args.scale}")
-    if not args.beta1 > 0 or not args.beta2 >= 0:
-        raise ValueError(f"--beta1 must be positive and --beta2 non-negative, got {args.beta1}, {args.beta2}")
+    if not 0 <= args.min_opacity <= 1:
+        raise ValueError(f"--min-opacity must lie in [0, 1] (0: off), got {args.min_opacity}")
+    if not args.floor_margin >= 0:
+        raise ValueError(f"--floor-margin must be non-negative, got {args.floor_margin}")
     rot = up_rotation(args.up)
     waypoints = load_path(args.path, scale=args.scale, up=args.up)
     g = load_ply(args.map)
@@ -258,8 +306,7 @@ def _risk(args: argparse.Namespace) -> int:
         spread = args.scale * np.asarray(g.sigmas, np.float64)
         kind = "isotropic"
     obstacles = obstacle_mask(means, args.floor_height, margin=args.floor_margin)
-    if args.min_opacity > 0:
-        obstacles = obstacles & (np.asarray(g.opacities) >= args.min_opacity)
+    obstacles = opacity_filter("raem risk", obstacles, g.opacities, args.min_opacity, g.capacity, g.dtype)
     rows, union = _risk_table(waypoints, means, spread, obstacles, args.eps, args.beta1, args.beta2)
     floor = "no floor rule" if args.floor_height is None else f"floor at {args.floor_height} m + {args.floor_margin} m left out"
     print(
@@ -300,7 +347,7 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"{r['run']:<{width}} {r['status']:>8} {cells[0]:>9} {cells[1]:>9} {wall if wall is None else f'{wall:.0f}':>9}")
     failed = [r for r in rows if r["status"] == "failed"]
     for r in failed:
-        print(f"failed: {r['run']}: {r['error']}")
+        print(f"failed: {r['run']}: {_cli_words(str(r['error']))}")
     print(f"{len(rows) - len(failed)} of {len(rows)} runs finished; summary: {out / 'sweep.csv'}, {out / 'sweep.json'}")
     return 1 if failed else 0
 
@@ -394,6 +441,13 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _cli_words(message: str) -> str:
+    """A library error in the command line's words: ``force=True`` is ``--force`` here."""
+    from .experiment.rundir import FORCE_HINT
+
+    return message.replace(FORCE_HINT, "use --force to start it afresh")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``raem`` console script; returns the exit status.
 
@@ -401,16 +455,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: the arguments (default ``sys.argv[1:]``).
 
     Returns:
-        0 on success, 2 for bad input (one line on stderr), 130 when interrupted.
+        0 on success, 2 for bad input (one line on stderr), 130 when interrupted (with ``argv``
+        None, the process's own command line, a further Ctrl-C is then ignored while it exits).
     """
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
     except KeyboardInterrupt:
+        if argv is None:  # this process's own command line: a further Ctrl-C while it exits is ignored
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         print("raem: interrupted; rerun the same command to resume after the last finished step", file=sys.stderr)
         return 130
     except (ValueError, OSError) as e:
-        print(f"raem: error: {e}", file=sys.stderr)
+        print(f"raem: error: {_cli_words(str(e))}", file=sys.stderr)
         return 2
 
 

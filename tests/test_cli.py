@@ -3,6 +3,7 @@
 import io
 import json
 import math
+import os
 import struct
 import subprocess
 import sys
@@ -152,6 +153,12 @@ def test_progress_bar_on_a_terminal():
         (["risk", "{tmp}/missing.ply", "--path", "{csv}"], "no such file"),
         (["risk", "{file}", "--path", "{csv}", "--eps", "2"], "--eps must lie in"),
         (["risk", "{file}", "--path", "{csv}", "--up", "q"], "up must be one of"),
+        (["risk", "{file}", "--path", "{csv}", "--min-opacity", "2"], "--min-opacity must lie in [0, 1]"),
+        (["risk", "{file}", "--path", "{csv}", "--min-opacity", "-1"], "--min-opacity must lie in [0, 1]"),
+        (["run", "{tmp}"], "is a directory; give a TOML file"),
+        (["run", "{quick}", "--out", "/proc/raem-out"], "--out /proc/raem-out: cannot write in /proc"),
+        (["demo", "--toy", "--seed", "-1"], "--seed must be a non-negative integer, got -1"),
+        (["demo", "--toy", "--set", "policy.beta1=2"], "--set sets keys of the quick protocol, which --toy does not run"),
     ],
 )
 def test_errors_are_one_line_before_any_work(args, match, tmp_path, capsys, monkeypatch):
@@ -168,6 +175,49 @@ def test_errors_are_one_line_before_any_work(args, match, tmp_path, capsys, monk
     err = capsys.readouterr().err
     assert err.startswith("raem: error:") and err.count("\n") == 1, err
     assert match in err
+
+
+def test_run_on_a_bad_scene_writes_nothing(tmp_path, capsys):
+    """An unknown scene or a mesh that is not one fails before anything is written, so that the
+    corrected command is not refused as "a run of a different config"."""
+    (tmp_path / "room.obj").write_bytes(b"not a mesh\x00\x01")
+    (tmp_path / "path.csv").write_text("0,0,0.3\n1,0,0.3\n")
+    mesh = tmp_path / "mesh.toml"  # the quick config on that "mesh"
+    mesh.write_text(QUICK.read_text().replace('name = "default"', 'mesh = "room.obj"\npath = "path.csv"'))
+    out = tmp_path / "D"
+    for config, bad, match in ((QUICK, ["--set", 'scene.name="bogus"'], "unknown scene 'bogus'"), (mesh, [], "no mesh geometry")):
+        assert cli.main(["run", str(config), "--out", str(out), *TINY, *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("raem: error:") and err.count("\n") == 1 and match in err, err
+        assert not out.exists(), "nothing may be written before the config and the scene are known good"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes in any folder")
+def test_out_in_a_folder_without_write_permission(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    assert cli.main(["run", str(QUICK), "--out", str(locked / "run"), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"raem: error: --out {locked / 'run'}: cannot write in {locked}") and err.count("\n") == 1, err
+
+
+def test_a_config_that_sets_nothing_says_so_first(tmp_path, capsys, monkeypatch):
+    """An empty config is the paper's full protocol (tens of minutes): the first line says so."""
+    from raem_jax import experiment
+
+    def stopped(*args, **kwargs):  # the user, warned, stops it
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiment, "run_experiment", stopped)
+    (tmp_path / "empty.toml").write_text("")
+    assert cli.main(["run", str(tmp_path / "empty.toml"), "--out", str(tmp_path / "o")]) == 130
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith(f"raem run: {tmp_path / 'empty.toml'}: every value is the default, the paper's full protocol"), first
+    assert "256 x 256 views" in first and "250 / 250 candidates" in first
+    (tmp_path / "mine.toml").write_text("[capture]\nwidth = 32\nheight = 32\n")
+    assert cli.main(["run", str(tmp_path / "mine.toml"), "--out", str(tmp_path / "o")]) == 130
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "every value is the default" not in first and "32 x 32 views" in first, first
 
 
 def test_help_and_version(capsys):

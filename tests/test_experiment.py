@@ -370,3 +370,64 @@ def test_oracle_keeps_the_fit_of_its_lowest_w2(tmp_path):
             rgb, depth = gt.render(cam)
             mapper.add_frame(Frame(rgb, depth, cam))
             assert ev(mapper.gaussians, mapper.frames)["w2_mean"] == tried[i]
+
+
+# ------------------------------------------------------------------------------------ unreadable run directories
+class _SceneBuilt(Exception):
+    """Raised by a patched build_scene: the run got past its checks of the run directory."""
+
+
+def _run_dir_by_hand(out: Path, config: ExperimentConfig, *, state: bytes | None) -> None:
+    """A run directory whose step 0 is logged, with ``state`` as its saved mapper (None: absent)."""
+    (out / "state").mkdir(parents=True)
+    (out / "config.toml").write_text(dump_config(config))
+    (out / "steps.jsonl").write_text(json.dumps({"step": 0, "stage": 0}) + "\n")
+    if state is not None:
+        (out / "state" / "step_000.mapper").write_bytes(state)
+
+
+@pytest.mark.parametrize("state", [b"", b"PK\x03\x04 cut short"], ids=["empty", "truncated"])
+def test_resume_from_an_unreadable_mapper_state_names_the_file(tmp_path, monkeypatch, state):
+    """A saved mapper state that a full disk or a cut copy left unreadable: a RunDirError naming
+    the file and the way out (force), before any work; with force the run starts afresh."""
+    config = load_experiment_config(QUICK, TINY)
+    out = tmp_path / "run"
+    _run_dir_by_hand(out, config, state=state)
+
+    def built(c):
+        raise _SceneBuilt
+
+    monkeypatch.setattr(protocol, "build_scene", built)
+    with pytest.raises(RunDirError, match=r"step_000\.mapper: the saved mapper state of step 0 cannot be read .*force=True") as e:
+        run_experiment(config, out)
+    assert "\n" not in str(e.value)
+    with pytest.raises(_SceneBuilt):  # force: past the checks, to a fresh run
+        run_experiment(config, out, force=True)
+    assert (out / "state" / "step_000.mapper").read_bytes() == state, "nothing is removed before the scene is built"
+
+
+def test_resume_cli_names_the_unreadable_state_and_force(tmp_path, capsys):
+    from raem_jax import cli
+
+    config = load_experiment_config(QUICK, TINY)
+    out = tmp_path / "run"
+    _run_dir_by_hand(out, config, state=b"")
+    assert cli.main(["run", str(QUICK), "--out", str(out), *(a for t in TINY for a in ("--set", t))]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("raem: error:") and err.count("\n") == 1, err
+    assert "step_000.mapper" in err and "use --force to start it afresh" in err and "force=True" not in err
+
+
+def test_a_corrupt_config_toml_is_named_as_unreadable(tmp_path, monkeypatch):
+    """A run directory whose config.toml cannot be read is not "a run of a different config"."""
+    config = load_experiment_config(QUICK, TINY)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.toml").write_bytes(b"\xff\xfe [[[ not toml")
+    monkeypatch.setattr(protocol, "build_scene", lambda c: pytest.fail("work started before the checks"))
+    with pytest.raises(RunDirError, match=r"config\.toml: the run's config cannot be read .*force=True") as e:
+        run_experiment(config, out)
+    assert "different config" not in str(e.value)
+    (out / "config.toml").write_text("seed = [unclosed\n")
+    with pytest.raises(RunDirError, match="cannot be read"):
+        run_experiment(config, out)

@@ -436,7 +436,8 @@ def run_experiment(
         config: the experiment.
         out_dir: the run directory (SPEC 11). An earlier run of the same config there is resumed
             after its last finished step; a run of another config is an error unless ``force``.
-        force: start afresh on a run directory of another config.
+        force: start afresh on a run directory of another config, or on an earlier run that cannot
+            resume (its ``config.toml``, step log or saved mapper state cannot be read).
         stage1_from: a run directory whose finished stage 1 this run starts from (same
             :func:`stage1_key`); the result equals running stage 1 again.
         progress: called as ``progress(step, total_steps, phase)`` before each phase, and with
@@ -468,15 +469,41 @@ def run_experiment(
     for what, f in (("mesh", config.scene.mesh), ("path", config.scene.path)):
         if f is not None and not Path(f).is_file():
             raise ValueError(f"scene.{what}: file not found: {f}")
-    rundir.prepare(out, _config.dump_config(config), force=force)
-    records = rundir.read_steps(out)
-    run = _Run(config, out, progress)
+
+    def restore(step: int) -> Mapper:
+        """The mapper saved after ``step``; a RunDirError naming the file when it is missing or unreadable."""
+        import zipfile
+
+        from ..mapping import MappingError
+
+        state = rundir.state_path(out, step)
+        if not state.is_file():
+            raise rundir.RunDirError(f"{state}: the saved mapper state of step {step} is missing; {rundir.FORCE_HINT}")
+        try:
+            return Mapper.restore(state)
+        except (MappingError, EOFError, OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+            reason = (str(e) or type(e).__name__).splitlines()[0]
+            raise rundir.RunDirError(f"{state}: the saved mapper state of step {step} cannot be read ({reason}); {rundir.FORCE_HINT}") from None
+
+    # Nothing is written before the run directory, its saved state and the scene are known good.
+    text = _config.dump_config(config)
+    resume = rundir.inspect(out, text, force=force)
+    records, mapper = [], None
+    if resume:
+        try:
+            records = rundir.read_steps(out)
+            if records:
+                mapper = restore(len(records) - 1)
+        except rundir.RunDirError:
+            if not force:
+                raise
+            resume, records = False, []  # force: an earlier run that cannot resume starts afresh
+    run = _Run(config, out, progress)  # builds the scene: an unknown or unreadable one fails here
     try:
+        if not resume:
+            rundir.start(out, text)
         if records:
-            state = rundir.state_path(out, len(records) - 1)
-            if not state.is_file():
-                raise rundir.RunDirError(f"{out}: the mapper state of step {len(records) - 1} is missing; use --force to start afresh")
-            run.mapper = Mapper.restore(state)
+            run.mapper = mapper
         elif stage1_from is not None:
             records = run.reuse_stage1(stage1_from)
         else:

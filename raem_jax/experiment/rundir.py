@@ -21,18 +21,22 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import tomllib
 from pathlib import Path
 
 from .._checks import atomic_write as _atomic_write
 
 __all__ = [
+    "FORCE_HINT",
     "STAGE1_STATE",
     "RunDirError",
     "append_step",
     "atomic_write",
     "atomic_write_text",
+    "inspect",
     "prepare",
     "read_steps",
+    "start",
     "state_path",
 ]
 
@@ -42,6 +46,8 @@ STATE_DIR = "state"
 STAGE1_STATE = "stage1.mapper"
 #: What a run writes; ``--force`` removes these and nothing else.
 RUN_ENTRIES = (CONFIG_FILE, STEPS_FILE, STATE_DIR, "frames", "map.ply", "metrics.json", "plots")
+#: How an error that a fresh start would clear ends (the command line says ``--force`` instead).
+FORCE_HINT = "start it afresh with force=True"
 
 
 class RunDirError(ValueError):
@@ -79,39 +85,78 @@ def dumps(obj, indent=None) -> str:
     return json.dumps(_json_safe(obj), indent=indent, allow_nan=False)
 
 
+def inspect(out_dir, config_text: str, *, force: bool = False) -> bool:
+    """What :func:`prepare` finds in ``out_dir``, without writing anything; True when it resumes an earlier run.
+
+    Arguments:
+        out_dir: the run directory (absent, empty, or holding a run).
+        config_text: the resolved config as TOML (``dump_config``).
+        force: a run directory of another config, or one whose ``config.toml`` cannot be read,
+            is to be started afresh (False is returned).
+
+    Returns:
+        Whether the directory holds an earlier run of the same config (to be resumed). Raises
+        :class:`RunDirError` for a non-empty directory that is not a run directory, and without
+        ``force`` for a run directory of another config or an unreadable ``config.toml``.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"output {out} exists and is not a directory")
+    if not (out.is_dir() and any(out.iterdir())):
+        return False
+    cfg = out / CONFIG_FILE
+    if not cfg.is_file():
+        raise RunDirError(f"output directory {out} is not empty and holds no run (no {CONFIG_FILE}); choose another --out")
+    try:
+        text = cfg.read_text()
+        tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        if force:
+            return False
+        raise RunDirError(f"{cfg}: the run's config cannot be read ({_reason(e)}); {FORCE_HINT}, or choose another output directory") from None
+    if text == config_text:
+        return True
+    if not force:
+        raise RunDirError(f"output directory {out} holds a run of a different config; use --force to start it afresh, or another --out")
+    return False
+
+
+def start(out_dir, config_text: str) -> None:
+    """Start a fresh run of ``config_text`` in ``out_dir``: remove its run files (:data:`RUN_ENTRIES`, nothing else), write ``config.toml``."""
+    out = Path(out_dir)
+    for name in RUN_ENTRIES:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / CONFIG_FILE, config_text)
+
+
 def prepare(out_dir, config_text: str, *, force: bool = False) -> bool:
     """Make ``out_dir`` ready for a run of ``config_text``; True when it resumes an earlier run.
 
     Arguments:
         out_dir: the run directory (created when absent).
         config_text: the resolved config as TOML (``dump_config``).
-        force: start afresh on a run directory of another config (its run files are removed).
+        force: start afresh on a run directory of another config, or one whose ``config.toml``
+            cannot be read (its run files are removed).
 
     Returns:
         Whether the directory holds an earlier run of the same config (to be resumed).
-        Raises :class:`RunDirError` for a non-empty directory that is not a run directory, or
-        a run directory of another config without ``force``.
+        Raises :class:`RunDirError` as :func:`inspect` does.
     """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise RunDirError(f"output {out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        cfg = out / CONFIG_FILE
-        if not cfg.is_file():
-            raise RunDirError(f"output directory {out} is not empty and holds no run (no {CONFIG_FILE}); choose another --out")
-        if cfg.read_text() == config_text:
-            return True
-        if not force:
-            raise RunDirError(f"output directory {out} holds a run of a different config; use --force to start it afresh, or another --out")
-        for name in RUN_ENTRIES:
-            p = out / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / CONFIG_FILE, config_text)
+    if inspect(out_dir, config_text, force=force):
+        return True
+    start(out_dir, config_text)
     return False
+
+
+def _reason(e: BaseException) -> str:
+    """A one-line reason for an unreadable file."""
+    text = getattr(e, "strerror", None) or str(e) or type(e).__name__
+    return text.splitlines()[0]
 
 
 def read_steps(out_dir) -> list[dict]:
