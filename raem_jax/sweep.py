@@ -57,7 +57,9 @@ import math
 import multiprocessing
 import os
 import re
+import signal
 import sys
+import threading
 import time
 import tomllib
 import traceback
@@ -179,6 +181,8 @@ def load_sweep(source) -> Sweep:
         run (with the run's name); an unknown procedural scene; two runs of the same config.
     """
     path = Path(source)
+    if path.is_dir():
+        raise SweepError(f"sweep file {path} is a directory; give a TOML file, e.g. experiments/sweeps/smoke.toml")
     if not path.is_file():
         raise SweepError(f"sweep file not found: {path}")
     try:
@@ -245,12 +249,13 @@ def load_sweep(source) -> Sweep:
 
 
 # ------------------------------------------------------------------------------------ the worker
-def _execute(task: dict) -> dict:
+def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
     """Run one task in a worker (process pool or Ray); never raises for a failing run.
 
     ``task``: ``name``, ``config`` (TOML text), ``out``, ``stage1_from`` (a path or None), ``force``,
-    ``x64`` (the caller's ``jax_enable_x64``, or None). Returns the summary row's run fields, or
-    ``status = "failed"`` with ``error`` (one line) and ``traceback``.
+    ``x64`` (the caller's ``jax_enable_x64``, or None); ``progress``: the run's progress callback.
+    Returns the summary row's run fields, or ``status = "failed"`` with ``error`` (one line) and
+    ``traceback``.
     """
     t0 = time.perf_counter()
     try:
@@ -259,7 +264,7 @@ def _execute(task: dict) -> dict:
 
             jax.config.update("jax_enable_x64", bool(task["x64"]))
         config = load_experiment_config(tomllib.loads(task["config"]))
-        results = run_experiment(config, task["out"], force=task["force"], stage1_from=task["stage1_from"])
+        results = run_experiment(config, task["out"], force=task["force"], stage1_from=task["stage1_from"], progress=progress)
         return {"status": "ok", **_metrics_fields(results.metrics), "wall_s": time.perf_counter() - t0}
     except Exception as e:  # the sweep records it and goes on
         return {
@@ -268,6 +273,29 @@ def _execute(task: dict) -> dict:
             "traceback": traceback.format_exc(),
             "wall_s": time.perf_counter() - t0,
         }
+
+
+def _execute_in_pool(task: dict) -> dict:
+    """:func:`_execute` in a pool worker of the local backend, which the sweep stops with SIGTERM.
+
+    The worker never sees Ctrl-C (SIGINT is blocked in it, :meth:`_LocalBackend.submit`): the
+    sweep decides. SIGTERM asks the run to stop: at its next progress report (between phases and
+    after every mapping iteration, never inside a write) it unwinds, and the worker ends; the run
+    resumes after its last finished step on a rerun.
+    """
+    stopping = threading.Event()
+
+    def progress(*args, **kwargs):
+        if stopping.is_set():
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stopping.set())
+    try:
+        return _execute(task, progress)
+    except KeyboardInterrupt:
+        os._exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _metrics_fields(m: Mapping) -> dict:
@@ -283,6 +311,10 @@ def _metrics_fields(m: Mapping) -> dict:
 
 
 # ------------------------------------------------------------------------------------ backends
+#: Seconds the local pool's workers get to unwind their runs when a sweep stops, before they are killed.
+STOP_GRACE_S = 5.0
+
+
 class _LocalBackend:
     """A process pool (spawn) of ``jobs`` workers, or a given executor."""
 
@@ -293,14 +325,25 @@ class _LocalBackend:
     def _pool(self):
         return concurrent.futures.ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
 
+    def _submit(self, task):
+        if not self.own:
+            return self.executor.submit(_execute, task)
+        # the pool starts its workers here: they inherit a blocked SIGINT, so that a Ctrl-C to the
+        # terminal's process group reaches the sweep alone, which stops them (abort)
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            return self.executor.submit(_execute_in_pool, task)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
     def submit(self, task):
         try:
-            return self.executor.submit(_execute, task)
+            return self._submit(task)
         except concurrent.futures.process.BrokenProcessPool:
             if not self.own:
                 raise
             self.executor = self._pool()  # a worker died (a crash, out of memory): start a fresh pool
-            return self.executor.submit(_execute, task)
+            return self._submit(task)
 
     def wait(self, handles):
         done, _ = concurrent.futures.wait(handles, return_when=concurrent.futures.FIRST_COMPLETED)
@@ -315,6 +358,33 @@ class _LocalBackend:
     def close(self, wait: bool = True):
         if self.own:
             self.executor.shutdown(wait=wait, cancel_futures=True)
+
+    def abort(self, handles) -> None:
+        """Stop now: cancel the queued runs, stop the running ones (SIGTERM, then SIGKILL after
+        :data:`STOP_GRACE_S`, at once on a further Ctrl-C) and wait for the workers to end."""
+        for h in handles:
+            h.cancel()
+        if not self.own:
+            return
+        procs = [p for p in (getattr(self.executor, "_processes", None) or {}).values()]
+        hurry = threading.Event()
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: hurry.set()) if main else None
+        try:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            deadline = time.monotonic() + STOP_GRACE_S
+            while any(p.is_alive() for p in procs) and time.monotonic() < deadline and not hurry.is_set():
+                time.sleep(0.05)
+            for p in procs:
+                if p.is_alive():
+                    p.kill()
+                p.join()
+            self.executor.shutdown(wait=True, cancel_futures=True)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
 
 
 def _import_ray():
@@ -352,6 +422,12 @@ class _RayBackend:
     def close(self, wait: bool = True):
         if self.own:
             self.ray.shutdown()
+
+    def abort(self, handles) -> None:
+        """Stop now: cancel the running tasks, then close."""
+        for h in handles:
+            self.ray.cancel(h, force=True)
+        self.close(wait=False)
 
 
 # ------------------------------------------------------------------------------------ the sweep
@@ -528,8 +604,12 @@ def run_sweep(
                 what = res["status"] if res["status"] != "failed" else f"failed ({res.get('error')})"
                 w2 = f", W2 mean {res['w2_mean']:.4f}" if isinstance(res.get("w2_mean"), float) else ""
                 progress(done, total, f"{run.name}: {what}{w2} ({res.get('wall_s') or 0:.0f} s)")
-    except BaseException:  # interrupted: do not wait for the running runs (they resume on a rerun)
-        be.close(wait=False)
+    except BaseException as e:  # interrupted: stop the running runs (they resume on a rerun)
+        be.abort(list(running))
+        if isinstance(e, KeyboardInterrupt):  # the summary says where the sweep stopped
+            for run in running.values():
+                rows[run.name].update(status="interrupted")
+            write_summary()
         raise
     be.close()
     write_summary()

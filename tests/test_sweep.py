@@ -8,14 +8,20 @@ goes through each real backend, the spawn process pool and Ray, compared with th
 """
 
 import concurrent.futures
+import contextlib
 import csv
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from raem_jax import cli
-from raem_jax.experiment import load_experiment_config, stage1_key
+from raem_jax.experiment import load_experiment_config, run_experiment, stage1_key
 from raem_jax.sweep import SweepError, load_sweep, run_sweep
 
 pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
@@ -386,3 +392,70 @@ def test_a_finished_groups_runs_go_before_later_groups(tmp_path, monkeypatch):
     with concurrent.futures.ThreadPoolExecutor(1) as ex:
         run_sweep(path, tmp_path / "out", jobs=1, executor=ex)
     assert started == ["policy=fisherrf,seed=0", "policy=raem_fisherrf,seed=0", "policy=fisherrf,seed=1", "policy=raem_fisherrf,seed=1"]
+
+
+def test_a_sweep_file_that_is_a_directory(tmp_path, capsys):
+    with pytest.raises(SweepError, match="is a directory; give a TOML file"):
+        load_sweep(tmp_path)
+    assert cli.main(["sweep", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("raem: error:") and err.count("\n") == 1 and "is a directory" in err, err
+
+
+# ------------------------------------------------------------------------------------ Ctrl-C
+def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
+    """`raem sweep` in its own process group (a terminal's), sent Ctrl-C twice 0.3 s apart while its
+    worker runs step 1: exit status 130, no traceback, no temporary file, no process left; the
+    summary says the run was interrupted, and a rerun resumes after step 0."""
+    quick = ROOT / "experiments" / "configs" / "quick.toml"
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'base = "{quick}"\n[set]\n"protocol.stage1_views" = 1\n"protocol.stage2_views" = 0\n'
+                     '"protocol.stage1_candidates" = 4\n"mapping.iterations" = 2\n"evaluation.plots" = false\n[[variants]]\n')
+    out = tmp_path / "out"
+    steps = out / "base" / "steps.jsonl"
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl")
+    p = subprocess.Popen([sys.executable, "-m", "raem_jax.cli", "sweep", str(sweep), "--out", str(out)], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 150
+        while not steps.is_file() and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert steps.is_file(), f"the sweep never finished its initial view: {p.poll()}"
+        step0 = steps.read_text()
+        for k in range(2):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGINT)
+            time.sleep(0.3 * (k == 0))
+        _, err = p.communicate(timeout=40)
+    finally:
+        if p.poll() is None:  # a hang fails the test instead of hanging it
+            os.killpg(p.pid, signal.SIGKILL)
+            p.communicate()
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert err.rstrip().endswith("raem: interrupted; rerun the same command to resume after the last finished step"), err
+    assert not [f for f in out.rglob("*") if f.name.endswith(".tmp")]
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # the worker (and the pool's helpers) end with the sweep
+        try:
+            os.killpg(p.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail("a process of the sweep outlived it")
+    assert [r["status"] for r in json.loads((out / "sweep.json").read_text())["runs"]] == ["interrupted"]
+    # the rerun's run (what the sweep's worker calls) resumes: its first phase is step 1's
+    reports = []
+
+    def progress(step, total, phase, detail=None):
+        reports.append((step, total))
+        raise _Stop
+
+    with pytest.raises(_Stop):
+        run_experiment(load_sweep(sweep).runs[0].config, out / "base", progress=progress)
+    assert reports == [(1, 2)] and steps.read_text() == step0
+
+
+class _Stop(Exception):
+    """Stops a run at its first progress report."""
