@@ -1,17 +1,19 @@
 """Mapping benchmark (issue 11): fit quality, the cost of one iteration, end-to-end time and memory.
 
     .venv/bin/python benchmarks/bench_mapping.py [--scenes default,office,corridor] [--sizes 128,256]
-        [--views 6,11] [--iterations 60] [--heldout 4] [--repeats 5] [--seed 0]
+        [--views 6,11] [--iterations 60] [--heldout 4] [--repeats 5] [--seed 0] [--set KEY=VALUE ...]
 
 For every scene and image size it captures ``max(views)`` ground-truth RGB-D views as the
 experiment does (candidate poses around the path, in free space: ``sample_candidate_cameras``),
 fits them one by one with :class:`raem_jax.mapping.Mapper`, and after 6 and 11 views (``--views``)
-prints: training-view PSNR and depth L1 on valid pixels, held-out-view PSNR and depth L1 on
-covered pixels (rendered silhouette > 0.5; of the rendered depth and of the expected depth D / S),
-the share of those pixels that are well sampled (a training view saw their surface within 60
-degrees of its normal, ``surface_sampling >= 0.5``) and the PSNR and depth L1 on them alone,
-the Gaussian count, the mean closest-distance W2 along
-the path (SPEC 9) of the fitted map and of the unfitted one (the same densification, 0
+prints: training-view PSNR, depth L1 and relative depth L1 (``|D - D_obs| / D_obs``) on valid
+pixels, held-out-view PSNR and depth L1 on covered pixels (rendered silhouette > 0.5; of the
+rendered depth and of the expected depth D / S), their relative depth L1 and their depth L1 on the
+surfaces within 2 m of the path (the observed point's distance to the path's polyline, where the
+risk is decided), the share of those pixels that are well sampled (a training view saw their
+surface within 60 degrees of its normal, ``surface_sampling >= 0.5``) and the PSNR and depth L1
+on them alone, the Gaussian count, the mean closest-distance W2 along the path (SPEC 9; the
+mappers get the scene's floor height, so floor splats carry their label) of the fitted map and of the unfitted one (the same densification, 0
 iterations), the wall time so far (compilation included) and peak RSS. Then, on the final map, one
 mapping iteration with a full window (4 views) against 4 forward renders of the same map, best of
 ``--repeats``, alternating.
@@ -29,12 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import machine, peak_rss_mb
-from raem_jax import metrics, risk
+from raem_jax import metrics, risk, sample_candidate_cameras
 from raem_jax.camera import stack_cameras, unstack_cameras
 from raem_jax.config import load_config
 from raem_jax.frames import Frame
-from raem_jax.groundtruth import RGBDRenderer, sample_candidate_cameras, surface_distance
-from raem_jax.mapping import Mapper, MappingConfig, fitting, surface_sampling, view_quality
+from raem_jax.groundtruth import RGBDRenderer, surface_distance
+from raem_jax.mapping import Mapper, MappingConfig, fitting, surface_points, surface_sampling, view_quality
 from raem_jax.render import pair_capacity, render
 from raem_jax.scenes import procedural
 
@@ -48,18 +50,33 @@ def capture(scene, n: int, seed: int, size: int) -> list[Frame]:
 #: A held-out pixel is well sampled when a training view saw its surface within 60 degrees of the
 #: normal (``surface_sampling >= 0.5``): there one-pixel isotropic Gaussians tile the surface.
 WELL_SAMPLED = 0.5
+#: Surfaces within this distance (m) of the path are where the risk is decided.
+NEAR_PATH = 2.0
 
 
-def quality(g, frames: list[Frame], covered_only: bool, training: list[Frame] | None = None) -> tuple[float, ...]:
-    """Means over the frames of PSNR (dB), depth L1 (cm) and expected-depth L1 (cm) (:func:`view_quality`).
+def path_distance(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Distance (m) from each point (..., 3) to the path's polyline (its segments between waypoints)."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(np.einsum("...sk,sk->...s", points[..., None, :] - a, ab) / np.einsum("sk,sk->s", ab, ab), 0.0, 1.0)
+    closest = a + t[..., None] * ab
+    return np.linalg.norm(points[..., None, :] - closest, axis=-1).min(-1)
 
-    With ``training``, also the share of covered pixels that are well sampled (%) and the PSNR and
-    depth L1 on those pixels alone.
+
+def quality(g, frames: list[Frame], covered_only: bool, training: list[Frame] | None = None, path: np.ndarray | None = None) -> tuple[float, ...]:
+    """Means over the frames of PSNR (dB), depth L1 (cm), expected-depth L1 (cm) and relative depth L1 (%) (:func:`view_quality`).
+
+    With ``path``, also the depth L1 (cm) on the pixels whose surface lies within ``NEAR_PATH`` of
+    it. With ``training``, also the share of covered pixels that are well sampled (%) and the PSNR
+    and depth L1 on those pixels alone.
     """
     rows = []
     for f in frames:
         q = view_quality(g, f, covered_only=covered_only)
-        row = [q.psnr, 100.0 * q.depth_l1, 100.0 * q.expected_depth_l1]
+        row = [q.psnr, 100.0 * q.depth_l1, 100.0 * q.expected_depth_l1, 100.0 * q.relative_depth_l1]
+        if path is not None:
+            near = np.nan_to_num(path_distance(surface_points(f), path), nan=np.inf) <= NEAR_PATH
+            row.append(100.0 * view_quality(g, f, covered_only=covered_only, where=near).depth_l1)
         if training is not None:
             good = surface_sampling(f, training) >= WELL_SAMPLED
             s = view_quality(g, f, covered_only=covered_only, where=good)
@@ -102,8 +119,11 @@ def iteration_ratio(mapper: Mapper, repeats: int) -> tuple[float, float, int]:
 
 
 def _value(text: str):
-    """A --set value as TOML reads it (numbers, booleans, strings)."""
-    return tomllib.loads(f"v = {text}")["v"]
+    """A --set value as TOML reads it (numbers, booleans, strings), or the bare word (``refine=off``)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
 
 
 def main() -> None:
@@ -116,15 +136,17 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a MappingConfig field (repeatable), e.g. --set stride=2 --set lr_means=1e-3")
+                    help="override a MappingConfig field (repeatable), e.g. --set stride=2 --set refine=off")
     ap.add_argument("--no-ratio", action="store_true", help="skip the iteration / forward-render ratio")
     args = ap.parse_args()
     checkpoints = sorted(int(v) for v in args.views.split(","))
     config = load_config(MappingConfig, {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     print(f"# bench_mapping: {machine()}")
     print(f"# {config}")
-    print("| scene | size | views | train PSNR | train depth L1 cm | held-out PSNR (covered) | held-out depth L1 cm | held-out D/S L1 cm | well sampled % | well-sampled PSNR | well-sampled depth L1 cm | Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| scene | size | views | train PSNR | train depth L1 cm | train rel. depth L1 % | held-out PSNR (covered) | held-out depth L1 cm | held-out D/S L1 cm "
+          "| held-out rel. depth L1 % | held-out depth L1 within 2 m of the path cm | well sampled % | well-sampled PSNR | well-sampled depth L1 cm "
+          "| Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     ratios = []
     for name in args.scenes.split(","):
         scene = procedural(name)
@@ -132,8 +154,8 @@ def main() -> None:
         for size in (int(s) for s in args.sizes.split(",")):
             frames = capture(scene, checkpoints[-1], args.seed, size)
             heldout = capture(scene, args.heldout, args.seed + 1000, size)
-            fitted = Mapper(dataclasses.replace(config, iterations=args.iterations), seed=args.seed)
-            raw = Mapper(dataclasses.replace(config, iterations=0), seed=args.seed)
+            fitted = Mapper(dataclasses.replace(config, iterations=args.iterations), seed=args.seed, floor_height=scene.floor_height)
+            raw = Mapper(dataclasses.replace(config, iterations=0), seed=args.seed, floor_height=scene.floor_height)
             fit_s = 0.0
             for k, frame in enumerate(frames, start=1):
                 t = time.perf_counter()
@@ -142,10 +164,10 @@ def main() -> None:
                 raw.add_frame(frame)
                 if k in checkpoints:
                     g = fitted.gaussians
-                    tp, tl, _ = quality(g, frames[:k], covered_only=False)
-                    hp, hl, he, share, sp, sl = quality(g, heldout, covered_only=True, training=frames[:k])
+                    tp, tl, _, tr = quality(g, frames[:k], covered_only=False)
+                    hp, hl, he, hr, hn, share, sp, sl = quality(g, heldout, covered_only=True, training=frames[:k], path=scene.path)
                     n = int(np.asarray(g.active_bool).sum())
-                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {hp:.2f} | {hl:.3f} | {he:.3f} | {share:.1f} | {sp:.2f} | {sl:.3f} | {n} | "
+                    print(f"| {name} | {size} | {k} | {tp:.2f} | {tl:.3f} | {tr:.2f} | {hp:.2f} | {hl:.3f} | {he:.3f} | {hr:.2f} | {hn:.3f} | {share:.1f} | {sp:.2f} | {sl:.3f} | {n} | "
                           f"{w2_mean(g, scene, d_hat):.4f} | {w2_mean(raw.gaussians, scene, d_hat):.4f} | {fit_s:.1f} | {peak_rss_mb():.0f} |", flush=True)
             if not args.no_ratio:
                 ratios.append((name, size, *iteration_ratio(fitted, args.repeats), int(np.asarray(fitted.gaussians.active_bool).sum())))
