@@ -777,6 +777,11 @@ def test_floor_labels_keep_floor_splats_out_of_the_risk_after_fitting(floor_mapp
     save_ply(tmp_path / "floor.ply", g)
     np.testing.assert_array_equal(np.asarray(load_ply(tmp_path / "floor.ply").floor_bool), floor[active])
     assert Mapper(SMALL).floor_height is None
+    # labels off: the same frame densifies the same Gaussians, none labelled
+    unlabelled = Mapper(dataclasses.replace(SMALL, floor_labels=False), floor_height=scene.floor_height)
+    assert unlabelled.floor_height is None
+    unlabelled.add_frame(grazing_frames[1][0])
+    assert unlabelled.gaussians.floor is None or not np.asarray(unlabelled.gaussians.floor_bool).any()
 
 
 # ----------------------------------------------------------------------------- refinement: a close view

@@ -58,6 +58,9 @@ class MappingConfig:
     floor_tolerance: float = 0.05
     #: ... and its normal within this many degrees of straight up.
     floor_max_tilt_deg: float = 30.0
+    #: Label floor Gaussians at all (false: no labels, whatever floor height the Mapper is given, so
+    #: the risk's height rule alone decides, as before labels existed).
+    floor_labels: bool = True
     #: Prune Gaussians whose opacity falls below this after a view's fit.
     min_opacity: float = 0.005
     #: Densify from every ``stride``-th pixel in each axis (sigma scales with it); 1 = every pixel.

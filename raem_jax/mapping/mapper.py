@@ -140,8 +140,8 @@ class Mapper:
       Gaussian is then labelled floor or not from the surface its pixel saw
       (:func:`~raem_jax.mapping.floor_pixels` with ``config.floor_tolerance`` and
       ``config.floor_max_tilt_deg``; :attr:`Gaussians.floor`), and the risk leaves the labelled
-      ones out (:func:`raem_jax.risk.obstacle_mask`). None (the default): no labels, for maps
-      without a floor rule (aerial paths).
+      ones out (:func:`raem_jax.risk.obstacle_mask`). None (the default), or
+      ``config.floor_labels = False``: no labels, for maps without a floor rule (aerial paths).
     """
 
     def __init__(self, config: MappingConfig | None = None, seed: int = 0, *, dtype=None, floor_height: float | None = None):
@@ -154,7 +154,7 @@ class Mapper:
             floor_height = check_number("Mapper", "floor_height", floor_height)
         self.config = config
         self.seed = int(seed)
-        self.floor_height = floor_height
+        self.floor_height = floor_height if config.floor_labels else None
         self.dtype = jnp.dtype(dtype or jnp.result_type(float))
         self._gaussians = Gaussians.empty(MIN_CAPACITY, dtype=self.dtype)
         self._frames: list[Frame] = []
