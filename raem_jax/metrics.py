@@ -18,7 +18,7 @@ from ._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints
 from .gaussians import Gaussians
 from .risk import map_arrays, path_risk
 from .risk.stats import stats_at_index
-from .risk.validate import as_dtype, check_no_nan, check_sigma, float_dtype
+from .risk.validate import as_dtype, check_mask, check_no_nan, check_sigma, float_dtype
 
 __all__ = ["w2_normal", "closest_distance", "path_w2"]
 
@@ -51,9 +51,13 @@ def closest_distance(
     ``means`` is a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic) or
     the centers with ``sigmas_or_covariances``, as in :func:`raem_jax.risk.path_risk`.
     mu_k = ||mu_i* - p_k||; sigma_k its directional standard deviation. A waypoint with no
-    obstacle Gaussian gets (+inf, 0).
+    obstacle Gaussian gets (+inf, 0); a Gaussians' inactive slots are never obstacles.
     """
-    means, sigmas_or_covariances, eps, _ = map_arrays("closest_distance", means, sigmas_or_covariances, eps, None)
+    fn = "closest_distance"
+    if isinstance(means, Gaussians):
+        active = means.active_bool
+        obstacle_mask = active if obstacle_mask is None else check_mask(fn, "obstacle_mask", obstacle_mask, active.shape[0]) & active
+    means, sigmas_or_covariances, eps, _ = map_arrays(fn, means, sigmas_or_covariances, eps, None)
     _, index = path_risk(waypoints, means, sigmas_or_covariances, eps, obstacle_mask=obstacle_mask, method=method)
     return stats_at_index(np.asarray(waypoints) if isinstance(waypoints, (list, tuple)) else waypoints, means, sigmas_or_covariances, index)
 
@@ -72,6 +76,8 @@ def path_w2(
     mu, sigma, d_hat, sigma_hat = (as_dtype(x, dt) for x in (mu, sigma, d_hat, sigma_hat))
     if mu.ndim != 1 or sigma.shape != mu.shape or d_hat.shape != mu.shape:
         raise ValueError(f"path_w2: mu, sigma and d_hat must have the same shape (K,), got {mu.shape}, {sigma.shape}, {d_hat.shape}")
+    if mu.shape[0] == 0:
+        raise ValueError("path_w2: mu, sigma and d_hat are empty; the mean over waypoints needs at least one waypoint")
     if sigma_hat.ndim not in (0, 1) or (sigma_hat.ndim == 1 and sigma_hat.shape != mu.shape):
         raise ValueError(f"path_w2: sigma_hat must be a scalar or have shape {mu.shape}, got {sigma_hat.shape}")
     sigma_hat = jnp.broadcast_to(sigma_hat, mu.shape)

@@ -108,3 +108,25 @@ _BAD = [
 def test_bad_input_raises(name, call):
     with pytest.raises(ValueError, match=name):
         call()
+
+
+def test_closest_distance_ignores_inactive_slots():
+    from raem_jax.gaussians import Gaussians
+
+    rng = np.random.default_rng(4)
+    means = np.column_stack([rng.uniform(0.5, 3, 8), rng.uniform(-1, 1, 8), rng.uniform(0.2, 1, 8)])
+    path = np.array([[0.0, 0.0, 0.1], [1.0, 0.0, 0.3]])
+    g = Gaussians.create(means, 0.05, 0.8, capacity=32, dtype=np.float64)
+    # the reference: the padded arrays with the first 8 (the active slots) as the obstacles
+    ref = metrics.closest_distance(path, np.asarray(g.means), np.asarray(g.sigmas), 0.1, obstacle_mask=np.arange(32) < 8)
+    for mask in (None, np.ones(32, bool)):
+        got = metrics.closest_distance(path, g, 0.1, obstacle_mask=mask)
+        for x, y in zip(got, ref):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    mu, sigma = metrics.closest_distance(path, Gaussians.empty(32), 0.1)
+    assert np.all(np.isposinf(np.asarray(mu))) and np.all(np.asarray(sigma) == 0)
+
+
+def test_path_w2_of_no_waypoint_is_an_error():
+    with pytest.raises(ValueError, match="path_w2: mu, sigma and d_hat are empty"):
+        metrics.path_w2(np.zeros(0), np.zeros(0), np.zeros(0))

@@ -577,6 +577,28 @@ def test_bad_input_under_jit_is_caught_at_run_time():
         jax.block_until_ready(g(1.5))
 
 
+def test_inactive_slots_are_never_obstacles():
+    """A Gaussians' padding slots (mean 0, sigma 1 m) never count, with or without an obstacle_mask."""
+    rng = np.random.default_rng(11)
+    means = np.column_stack([rng.uniform(0.5, 3, 10), rng.uniform(-1, 1, 10), rng.uniform(0.2, 1, 10)])
+    path = np.array([[0.0, 0.0, 0.1], [1.0, 0.0, 0.3], [2.0, 0.5, 0.3]])
+    g = Gaussians.create(means, 0.05, 0.8, capacity=64, dtype=np.float64)
+    assert float(risk.path_risk(path, np.asarray(g.means), np.asarray(g.sigmas), 0.1)[0][0]) < 0, "padding is near the path"
+    # the reference: the padded arrays with the first 10 (the active slots) as the obstacles
+    ref_a, ref_i = risk.path_risk(path, np.asarray(g.means), np.asarray(g.sigmas), 0.1, obstacle_mask=np.arange(64) < 10)
+    assert np.all(np.asarray(ref_i) < 10)
+    for mask in (None, np.ones(64, bool)):
+        for method in ("brute", "pruned"):
+            a, i = risk.path_risk(path, g, 0.1, obstacle_mask=mask, method=method)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(ref_a))
+            np.testing.assert_array_equal(np.asarray(i), np.asarray(ref_i))
+        masked = np.asarray(risk.environment_mask(path, g, 10.0, obstacle_mask=mask))
+        assert masked[:10].all() and not masked[10:].any()
+    a, i = risk.path_risk(path, Gaussians.empty(64), 0.1)
+    assert np.all(np.isposinf(np.asarray(a))) and np.all(np.asarray(i) == -1)
+    assert not np.asarray(risk.environment_mask(path, Gaussians.empty(64), 10.0)).any()
+
+
 def test_obstacle_mask_leaves_floor_labelled_gaussians_out_whatever_their_height():
     """A labelled floor splat lifted above the margin (up to 1 m) is no obstacle while the floor rule
     is on; the height rule still covers the unlabelled ones; no floor rule, no exclusion. Reference:

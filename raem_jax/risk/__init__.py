@@ -36,7 +36,8 @@ the minimum over Gaussians and its brute-force twin), and this module's public f
 :func:`raem_jax.metrics.closest_distance` take a :class:`~raem_jax.gaussians.Gaussians` in place
 of ``(means, sigmas_or_covariances)``: an anisotropic map (an imported INRIA PLY) then uses its
 full covariances, an isotropic one its sigmas, so the covariances cannot be dropped by accident.
-Bare arrays are still accepted.
+Bare arrays are still accepted. A Gaussians' inactive slots (its padding) are never obstacles,
+whatever ``obstacle_mask`` the caller passes.
 """
 
 from __future__ import annotations
@@ -197,7 +198,8 @@ def path_risk(
         sigmas_or_covariances: with bare means, the sigmas (N,) or covariances (N, 3, 3); with a
             Gaussians, omit it (a scalar here is read as ``eps``: ``path_risk(path, g, 0.1)``).
         eps: AV@R confidence level in (0, 1).
-        obstacle_mask: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`).
+        obstacle_mask: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`); a
+            Gaussians' inactive slots never are, with or without it.
         robot_radius: subtracted from alpha (>= 0).
         opacities: (N,) for ``min_opacity`` (taken from a Gaussians when omitted).
         min_opacity: Gaussians below this opacity are not obstacles (0: off).
@@ -212,6 +214,7 @@ def path_risk(
         the AV@R-closest Gaussian (-1 where there is none).
     """
     fn = "path_risk"
+    active = means.active_bool if isinstance(means, Gaussians) else None
     means, sigmas_or_covariances, eps, opacities = map_arrays(fn, means, sigmas_or_covariances, eps, opacities)
     if method not in ("auto", "pruned", "brute"):
         raise ValueError(f"{fn}: method must be 'auto', 'pruned' or 'brute', got {method!r}")
@@ -225,6 +228,8 @@ def path_risk(
     aniso, params = gaussian_params(fn, "sigmas_or_covariances", sigmas_or_covariances, dt, n)
     e = check_scalar(fn, "eps", check_eps(fn, eps))
     valid = check_mask(fn, "obstacle_mask", obstacle_mask, n)
+    if active is not None:
+        valid = valid & active  # a map's inactive slots are never obstacles, whatever obstacle_mask says
     r = check_values(fn, "robot_radius", check_scalar(fn, "robot_radius", real_array(fn, "robot_radius", robot_radius)), lambda xp, a: ~(xp.isfinite(a) & (a >= 0)), "must be non-negative and finite")
     valid = opacity_filter(fn, valid, opacities, min_opacity, n, dt)
     k = p.shape[0]
@@ -322,13 +327,15 @@ def environment_mask(
 ) -> Bool[Array, " n"]:
     """Masked environment M(p) = {i : ||mu_i - p_k|| <= r_k for some k}, obstacle Gaussians only.
 
-    ``means`` is a :class:`~raem_jax.gaussians.Gaussians` or the centers (N, 3). ``radii`` is per
+    ``means`` is a :class:`~raem_jax.gaussians.Gaussians` (its inactive slots are never in the
+    mask) or the centers (N, 3). ``radii`` is per
     waypoint (K,) or a scalar (the uniform-radius variant); +inf is allowed. Chunked over
     Gaussians (about 2^20 pairs per step).
     """
     fn = "environment_mask"
+    active = None
     if isinstance(means, Gaussians):
-        means = means.means
+        active, means = means.active_bool, means.means
     p = check_points(fn, "waypoints", waypoints)
     m = check_points(fn, "means", means)
     dt = float_dtype(p, m, radii)
@@ -338,6 +345,8 @@ def environment_mask(
         raise ValueError(f"{fn}: radii must be a scalar or have shape ({k},) (one per waypoint), got {tuple(r.shape)}")
     r = check_values(fn, "radii", r, lambda xp, a: xp.isnan(a) | (a < 0), "must be non-negative (no NaN)")
     valid = check_mask(fn, "obstacle_mask", obstacle_mask, n)
+    if active is not None:
+        valid = valid & active  # a map's inactive slots are never masked
     if k == 0 or n == 0:
         return jnp.zeros((n,), bool)
     r = jnp.broadcast_to(as_dtype(r, dt), (k,))
