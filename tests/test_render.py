@@ -384,3 +384,36 @@ def test_gradient_ignores_inactive_and_keeps_mask():
     assert float(jnp.abs(grad.means[5:30]).max()) > 0.0
     assert float(jnp.abs(grad.means[:5]).max()) == 0.0
     assert float(jnp.abs(grad.active).max()) == 0.0
+
+
+def test_nan_means_are_an_error_not_a_black_image():
+    """NaN means in active slots: an error eagerly, under jax.jit and under checked_jit (they
+    rendered as a black image, with finite gradients); finite means render as before."""
+    from raem_jax._checks import checked_jit
+
+    g = random_scene(np.random.default_rng(0), 12)
+    cam = CAMERAS["identity"](32, 32)
+    cap = pair_capacity(g, cam)
+    nan = jnp.full_like(g.means, jnp.nan)
+
+    def image(means):
+        return render(eqx.tree_at(lambda x: x.means, g, means), cam, pair_capacity=cap)
+
+    with pytest.raises(ValueError, match=r"render: gaussians.means contains NaN"):
+        image(nan)
+    with pytest.raises(ValueError, match=r"render: gaussians.means contains NaN"):
+        checked_jit(image)(nan)
+    jitted = jax.jit(image)
+    with pytest.raises(Exception, match=r"render: gaussians.means contains NaN"):
+        jax.block_until_ready(jitted(nan))
+    # a NaN in an inactive slot is not rendered, and not an error
+    off = Gaussians(g.means, g.log_scales, g.logit_opacities, g.rgb, jnp.ones(12, g.dtype).at[0].set(0.0))
+    out = render(eqx.tree_at(lambda x: x.means, off, g.means.at[0].set(jnp.nan)), cam, pair_capacity=cap)
+    assert np.all(np.isfinite(np.asarray(out.rgb)))
+    # under jit the check leaves the image bitwise that of the renderer's core without it
+    from raem_jax.render import _render
+
+    checked = jitted(g.means)
+    core, _ = jax.jit(lambda m: _render(eqx.tree_at(lambda x: x.means, g, m), cam, None, None, cap))(g.means)
+    np.testing.assert_array_equal(np.asarray(checked.rgb), np.asarray(core[..., :3]))
+    np.testing.assert_array_equal(np.asarray(checked.depth), np.asarray(core[..., 3]))

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .._checks import check_positive_int
+from .._checks import check_positive_int, is_traced
 from ..camera import Camera
 from ..gaussians import Gaussians
 from .binning import (
@@ -205,6 +205,22 @@ def _check_render_args(fn: str, gaussians, camera, tile_capacity):
     check_positive_int(fn, "tile_capacity", tile_capacity, allow_none=True)
 
 
+def _check_means(fn: str, gaussians: Gaussians) -> Gaussians:
+    """``gaussians``, or an error when an active slot's mean is NaN (it would render nothing, silently).
+
+    Eagerly a ``ValueError``; inside a caller's ``jit`` an ``equinox.error_if`` on the means, so
+    that the compiled call fails when it runs (:func:`raem_jax._checks.checked_jit`: the same
+    ``ValueError``). The means pass through unchanged: the rendered values do not change.
+    """
+    bad = jnp.any(jnp.isnan(gaussians.means) & gaussians.active_bool[..., None])
+    message = f"{fn}: gaussians.means contains NaN (in an active slot)"
+    if not is_traced(gaussians.means, gaussians.active):
+        if bool(bad):
+            raise ValueError(message)
+        return gaussians
+    return eqx.tree_at(lambda g: g.means, gaussians, eqx.error_if(gaussians.means, bad, message))
+
+
 def _output(image, overflow) -> RenderOutput:
     return RenderOutput(image[..., :3], image[..., 3], image[..., 4], overflow)
 
@@ -222,7 +238,8 @@ def render(
     renders a batch (vmap). Differentiable (custom VJP), jit- and vmap-able.
 
     Arguments:
-        gaussians: the map (inactive slots never contribute).
+        gaussians: the map (inactive slots never contribute). A NaN mean in an active slot is an
+            error, eagerly and inside a caller's ``jit`` (see :func:`raem_jax._checks.checked_jit`).
         camera: one :class:`~raem_jax.camera.Camera`, or a stacked one for a batch of views.
         tile_capacity: cap on every 16 x 16 tile's list length, for speed studies (``None``:
             complete); ``overflow`` counts the tiles it truncated.
@@ -237,6 +254,7 @@ def render(
     """
     fn = "render"
     _check_render_args(fn, gaussians, camera, tile_capacity)
+    gaussians = _check_means(fn, gaussians)
     cap = resolve_pair_capacity(fn, gaussians, camera, pair_capacity)
     if camera.batch_shape:
         image, overflow = jax.vmap(lambda c: _render(gaussians, c, None, tile_capacity, cap))(camera)
