@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import float_leaf, is_traced
+from ._checks import check_positive_int, float_leaf, is_traced
 
 __all__ = [
     "Camera",
@@ -166,8 +166,10 @@ def look_at(
     """A camera at ``eye`` looking at ``target``, image-up (camera -y) as close to ``up`` as possible.
 
     Horizontal field of view ``fov_deg``, square pixels (fy = fx), principal point at the image
-    center. ``eye == target`` or a forward direction parallel to ``up`` is a ``ValueError``.
+    center. ``eye == target``, a forward direction parallel to ``up`` or an image size that is not
+    a positive integer is a ``ValueError``.
     """
+    width, height = check_positive_int("look_at", "width", width), check_positive_int("look_at", "height", height)
     eye = np.asarray(eye, dtype=float)
     target = np.asarray(target, dtype=float)
     up = np.asarray(up, dtype=float)
@@ -196,7 +198,7 @@ def look_at(
     w2c[:3, :3] = rot
     w2c[:3, 3] = -rot @ eye
     fx = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2.0)
-    return Camera(fx, fx, width / 2.0, height / 2.0, int(width), int(height), w2c, near, far)
+    return Camera(fx, fx, width / 2.0, height / 2.0, width, height, w2c, near, far)
 
 
 def stack_cameras(cameras: Sequence[Camera]) -> Camera:

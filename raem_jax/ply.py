@@ -75,6 +75,8 @@ _F32_EPS = float(np.finfo(np.float32).eps)
 # ------------------------------------------------------------------------------------ export
 def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
     """Write the active Gaussians to ``path`` in the reference 3DGS PLY layout (SH degree 0)."""
+    if Path(path).is_dir():
+        raise IsADirectoryError(f"save_ply: {os.fspath(path)!r} is a directory; give a file name, e.g. {os.fspath(Path(path) / 'map.ply')!r}")
     keep = np.asarray(gaussians.active_bool)
     n = int(keep.sum())
     means = np.asarray(gaussians.means, np.float64)[keep]

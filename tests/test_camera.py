@@ -92,3 +92,12 @@ def test_stack_unstack_vmap_and_scaled():
     uv_full, _ = cams[0].project(jnp.array([2.0, 0.3, 1.2]))
     uv_half, _ = half.project(jnp.array([2.0, 0.3, 1.2]))
     np.testing.assert_allclose(np.asarray(uv_half), np.asarray(uv_full) / 2, atol=1e-9)
+
+
+@pytest.mark.own_checks
+@pytest.mark.parametrize("size", [{"width": 16.5}, {"height": 8.5}, {"width": 0}, {"height": True}])
+def test_look_at_image_size_must_be_a_positive_integer(size):
+    with pytest.raises(ValueError, match=f"look_at: {next(iter(size))} must be a positive integer"):
+        look_at([0, 0, 0], [1, 0, 0], **size)
+    cam = look_at([0, 0, 0], [1, 0, 0], width=np.int64(17), height=9)
+    assert (cam.width, cam.height) == (17, 9) and float(cam.cx) == 8.5 and float(cam.cy) == 4.5

@@ -326,3 +326,10 @@ def test_error_zero_quaternion(tmp_path):
     _write_ref(path, table)
     with pytest.raises(ValueError, match=r"zeroq\.ply.*zero quaternion"):
         load_ply(path)
+
+
+def test_save_ply_to_a_directory_names_it(tmp_path):
+    with pytest.raises(IsADirectoryError, match=r"save_ply: .* is a directory; give a file name, e.g. .*map\.ply") as e:
+        save_ply(tmp_path, _random_scene(np.random.default_rng(0), 4))
+    assert ".tmp" not in str(e.value)
+    assert list(tmp_path.iterdir()) == []

@@ -248,3 +248,18 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     assert rows["fisherrf"]["aim"] == "random / random" and rows["fisherrf"]["stage2_steps"] == 4
     report = write_report([root]).read_text()
     assert "oracle (diagnostic ceiling)" in report and "| fisherrf | random / random |" in report
+
+
+def _cells(line: str) -> int:
+    assert line.startswith("|") and line.endswith("|"), line
+    return line.count("|") - 1
+
+
+def test_table2_markdown_without_usable_runs_is_well_formed(tmp_path):
+    """No finished run: Table II's header, delimiter and rows have one cell count (no empty scene cell)."""
+    root = tmp_path / "sweep"
+    _run(root, "alpha", "fisherrf", 0, None, status="unfinished")
+    write_report([root])
+    lines = (root / "report" / "table2.md").read_text().strip().splitlines()
+    assert len(lines) > 2
+    assert {_cells(line) for line in lines} == {6}, lines

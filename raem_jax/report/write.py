@@ -129,9 +129,9 @@ def _stage2_md(rows) -> str:
 
 
 def _table2_md(rows, scenes) -> str:
-    head = ("| column | W2 mean, all scenes | empty mask (stage-2 steps) | " + " | ".join(f"{s}" for s in scenes)
-            + f" | paired Δ (column − {TABLE2_REFERENCE}) [95 % CI] | p | RaEM lower |")
-    lines = [head, "|---" * (6 + len(scenes)) + "|"]
+    head = ["column", "W2 mean, all scenes", "empty mask (stage-2 steps)", *scenes,
+            f"paired Δ (column − {TABLE2_REFERENCE}) [95 % CI]", "p", "RaEM lower"]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     by = {(r["column"], r["scene"]): r for r in rows}
     for column in dict.fromkeys(r["column"] for r in rows):
         o = by[(column, "overall")]
@@ -139,9 +139,9 @@ def _table2_md(rows, scenes) -> str:
             empty = f"{o['empty_steps']} / {o['stage2_steps']} ({100 * o['empty_steps'] / o['stage2_steps']:.0f} %)"
         else:
             empty = ABSENT
-        cells = " | ".join(_cell(by[(column, s)]["w2_mean"]) for s in scenes)
+        cells = [_cell(by[(column, s)]["w2_mean"]) for s in scenes]
         _, diff, pv, wins = _paired_cells(o["paired"])
-        lines.append(f"| {column} | {_cell(o['w2_mean'])} | {empty} | {cells} | {diff} | {pv} | {wins} |")
+        lines.append("| " + " | ".join([column, _cell(o["w2_mean"]), empty, *cells, diff, pv, wins]) + " |")
     return "\n".join(lines)
 
 
