@@ -144,7 +144,7 @@ def _run(args: argparse.Namespace) -> int:
     print(f"stage-2 mask sizes ({config.policy.name}): {sizes}; empty at steps {m['mask_empty_steps'] or 'none'}")
     print(f"coverage of the obstacle surface near the path: {m['coverage']:.1%}; {m['num_gaussians']} Gaussians")
     w = m["wall_s"]
-    phases = ", ".join(f"{p} {w[p]:.1f} s" for p in ("sample", "score", "capture", "fit", "evaluate", "plots") if p in w)
+    phases = ", ".join(f"{p} {w[p]:.1f} s" for p in ("sample", "score", "oracle", "capture", "fit", "evaluate", "plots") if p in w)
     print(f"wall time per phase (all steps, resumed parts included): {phases}; this invocation {w['run']:.1f} s")
     print(f"run directory: {out}")
     return 0

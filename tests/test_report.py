@@ -246,7 +246,9 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     assert rows["fisherrf"]["gain"]["mean"] == pytest.approx(((0.30 - 0.28) + (0.20 - 0.21)) / 2)
     assert rows["raem_fisherrf b1=0.2"]["unseen_steps"] == 2 and rows["fisherrf"]["floor_scored"] == 2
     assert rows["fisherrf"]["aim"] == "random / random" and rows["fisherrf"]["stage2_steps"] == 4
+    assert rows["oracle"]["per_view"] == pytest.approx([0.9, 0.5, (0.20 + 0.15) / 2])  # _run's steps: 0.9, 0.5, final
     report = write_report([root]).read_text()
+    assert "| oracle | 0.9000 | 0.5000 | 0.1750 |" in report
     assert "oracle (diagnostic ceiling)" in report and "| fisherrf | random / random |" in report
 
 

@@ -303,7 +303,8 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
         rules that ran, ``stage 1 / stage 2``), ``after_stage1`` and ``final`` (:func:`mean_ci` of
         the W2 mean), ``gain`` (:func:`mean_ci` of the per-run gain), ``oracle_share`` (None without
         oracle pairs) and ``oracle_pairs``, ``empty_steps``, ``unseen_steps`` and ``stage2_steps``
-        (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed).
+        (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed),
+        ``per_view`` (the mean over the runs of the W2 mean after each step; None when they differ in steps).
     """
     ok, _ = usable_runs(runs)
     ok = [r for r in ok if r.metrics.get("w2_mean_after_stage1") is not None]
@@ -333,5 +334,14 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
             "unseen_steps": sum(len(r.metrics.get("mask_unseen_steps", [])) for r in sel),
             "stage2_steps": sum(len(r.metrics.get("mask_sizes_stage2", [])) for r in sel),
             "floor_scored": sum(len(r.metrics.get("floor_scored", [])) for r in sel),
+            "per_view": _per_view(sel),
         })
     return rows
+
+
+def _per_view(runs: Sequence[ReportRun]) -> list[float] | None:
+    """The mean over ``runs`` of the W2 mean after each step (None when their step counts differ)."""
+    steps = [[as_float(x) for x in r.metrics.get("w2_mean_per_step", [])] for r in runs]
+    if not steps or len({len(x) for x in steps}) != 1 or not steps[0]:
+        return None
+    return np.mean(np.asarray(steps, np.float64), axis=0).tolist()

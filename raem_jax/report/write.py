@@ -128,6 +128,19 @@ def _stage2_md(rows) -> str:
     return "\n".join(lines)
 
 
+def _per_view_md(rows) -> str:
+    """The W2 mean after each step, averaged over every scene and seed of a column."""
+    rows = [r for r in rows if r["per_view"] is not None]
+    if not rows:
+        return "No column whose runs have equal step counts."
+    steps = max(len(r["per_view"]) for r in rows)
+    lines = ["| column | " + " | ".join(f"after {k}" for k in range(steps)) + " |", "|---|" + "---|" * steps]
+    for r in rows:
+        cells = [f"{x:.4f}" for x in r["per_view"]] + [ABSENT] * (steps - len(r["per_view"]))
+        lines.append(f"| {r['column']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _table2_md(rows, scenes) -> str:
     head = ["column", "W2 mean, all scenes", "empty mask (stage-2 steps)", *scenes,
             f"paired Δ (column − {TABLE2_REFERENCE}) [95 % CI]", "p", "RaEM lower"]
@@ -173,7 +186,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     ok, notes = usable_runs(runs)
     scenes = scenes_of(ok)
-    t1, t2 = table1(runs), table2(runs)
+    t1, t2, s2 = table1(runs), table2(runs), stage2_table(runs)
     _write_text(out / "table1.csv", _table1_csv(t1))
     _write_text(out / "table2.csv", _table2_csv(t2))
     t1_md = "\n\n".join(f"**{m}**\n\n{_table1_md(t1, m)}" for m in METRICS)
@@ -240,7 +253,11 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         "empty or no candidate saw it. Floor splats scored: final waypoints whose AV@R-closest Gaussian lies within 0.15 m "
         "of the floor and over 0.2 m from every obstacle.",
         "",
-        _stage2_md(stage2_table(runs)),
+        _stage2_md(s2),
+        "",
+        "W2 mean after each step (step 0: the initial view), averaged over every scene and seed of the column:",
+        "",
+        _per_view_md(s2),
         "",
         "## Table II: radius rules (RaEM-FisherRF stage 2)",
         "",
