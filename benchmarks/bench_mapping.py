@@ -12,9 +12,10 @@ rendered depth and of the expected depth D / S), their relative depth L1 and the
 surfaces within 2 m of the path (the observed point's distance to the path's polyline, where the
 risk is decided), the share of those pixels that are well sampled (a training view saw their
 surface within 60 degrees of its normal, ``surface_sampling >= 0.5``) and the PSNR and depth L1
-on them alone, the Gaussian count, the mean closest-distance W2 along the path (`docs/experiment.md`; the
-mappers get the scene's floor height, so floor splats carry their label) of the fitted map and of the unfitted one (the same densification, 0
-iterations), the wall time so far (compilation included) and peak RSS. Then, on the final map, one
+on them alone, the Gaussian count, the mean closest-distance W2 along the path
+(`docs/experiment.md`; the mappers get the scene's floor height, so floor splats carry their
+label) of the fitted map and of the unfitted one (the same densification, 0 iterations), the
+wall time so far (compilation included) and peak RSS. Then, on the final map, one
 mapping iteration with a full window (4 views) against 4 forward renders of the same map, best of
 ``--repeats``, alternating.
 """
