@@ -13,7 +13,8 @@ AV@R-closest obstacle Gaussian's ``N(mu, sigma^2)`` against the truth ``N(d_hat,
 Gaussian's sigma, the Gaussians the close view superseded and added, and the far view's PSNR and
 depth L1 after the close view's fit (what superseding did to the surfaces the close view does not
 show); and, once, the same after the far view alone and the close view's pixel footprint
-``D / f`` at the obstacle point. ``tests/test_mapping.py`` runs the same views.
+``D / f`` at the obstacle point's pixel (``D`` the depth observed there; the test takes the
+point's own depth, the same unless the pixel sees past the obstacle's edge). ``tests/test_mapping.py`` runs the same views.
 """
 
 from __future__ import annotations

@@ -828,9 +828,8 @@ def _closeup_case(name):
     w2_far, sigma_far = _waypoint_w2(mapper.gaussians, scene, k)
     step = mapper.add_frame(close)
     w2_close, sigma_close = _waypoint_w2(mapper.gaussians, scene, k)
-    uv, _ = close_cam.project(jnp.asarray(q))
-    u, v = (int(x) for x in np.floor(np.asarray(uv)))
-    footprint = float(close.depth[v, u]) / float(close_cam.fx)
+    _, depth = close_cam.project(jnp.asarray(q))
+    footprint = float(depth) / float(close_cam.fx)  # the close view's pixel footprint at the obstacle point
     assert step.superseded > 0
     assert w2_close <= 0.5 * w2_far, (w2_far, w2_close)
     assert sigma_close <= 2.0 * footprint < sigma_far, (sigma_far, sigma_close, footprint)
