@@ -1,10 +1,13 @@
 """Mapping benchmark (issue 11): fit quality, the cost of one iteration, end-to-end time and memory.
 
     .venv/bin/python benchmarks/bench_mapping.py [--scenes default,office,corridor] [--sizes 128,256]
-        [--views 6,11] [--iterations 60] [--heldout 4] [--repeats 5] [--seed 0] [--set KEY=VALUE ...]
+        [--views 6,11] [--iterations 60] [--heldout 4] [--repeats 5] [--seed 0] [--aim anchor]
+        [--set KEY=VALUE ...]
 
 For every scene and image size it captures ``max(views)`` ground-truth RGB-D views as the
-experiment does (candidate poses around the path, in free space: ``sample_candidate_cameras``),
+experiment does (candidate poses around the path, in free space: ``sample_candidate_cameras``;
+``--aim anchor``, the default, aims them as before the random headings, so the views and the
+tables in ``docs/benchmarks.md`` stay comparable; ``--aim random`` takes the experiment's new rule),
 fits them one by one with :class:`raem_jax.mapping.Mapper`, and after 6 and 11 views (``--views``)
 prints: training-view PSNR, depth L1 and relative depth L1 (``|D - D_obs| / D_obs``) on valid
 pixels, held-out-view PSNR and depth L1 on covered pixels (rendered silhouette > 0.5; of the
@@ -42,8 +45,8 @@ from raem_jax.render import pair_capacity, render
 from raem_jax.scenes import procedural
 
 
-def capture(scene, n: int, seed: int, size: int) -> list[Frame]:
-    cams = unstack_cameras(sample_candidate_cameras(scene, n, seed=seed, width=size, height=size))
+def capture(scene, n: int, seed: int, size: int, aim: str = "anchor") -> list[Frame]:
+    cams = unstack_cameras(sample_candidate_cameras(scene, n, seed=seed, width=size, height=size, aim=aim))
     with RGBDRenderer(scene) as gt:
         return [Frame(*gt.render(c), c) for c in cams]
 
@@ -136,6 +139,7 @@ def main() -> None:
     ap.add_argument("--heldout", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--aim", default="anchor", help="candidate headings: anchor (as before) or random (sample_candidate_cameras)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a MappingConfig field (repeatable), e.g. --set stride=2 --set refine=off")
     ap.add_argument("--no-ratio", action="store_true", help="skip the iteration / forward-render ratio")
@@ -143,7 +147,7 @@ def main() -> None:
     checkpoints = sorted(int(v) for v in args.views.split(","))
     config = load_config(MappingConfig, {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     print(f"# bench_mapping: {machine()}")
-    print(f"# {config}")
+    print(f"# {config}; aim={args.aim}")
     print("| scene | size | views | train PSNR | train depth L1 cm | train rel. depth L1 % | held-out PSNR (covered) | held-out depth L1 cm | held-out D/S L1 cm "
           "| held-out rel. depth L1 % | held-out depth L1 within 2 m of the path cm | well sampled % | well-sampled PSNR | well-sampled depth L1 cm "
           "| Gaussians | W2 fitted | W2 unfitted | wall s | peak RSS MB |")
@@ -153,8 +157,8 @@ def main() -> None:
         scene = procedural(name)
         d_hat = surface_distance(scene, scene.path)
         for size in (int(s) for s in args.sizes.split(",")):
-            frames = capture(scene, checkpoints[-1], args.seed, size)
-            heldout = capture(scene, args.heldout, args.seed + 1000, size)
+            frames = capture(scene, checkpoints[-1], args.seed, size, args.aim)
+            heldout = capture(scene, args.heldout, args.seed + 1000, size, args.aim)
             fitted = Mapper(dataclasses.replace(config, iterations=args.iterations), seed=args.seed, floor_height=scene.floor_height)
             raw = Mapper(dataclasses.replace(config, iterations=0), seed=args.seed, floor_height=scene.floor_height)
             fit_s = 0.0
