@@ -23,7 +23,7 @@ from .groundtruth import RGBDRenderer, free_space, surface_distance
 from .mapping import Mapper, MappingConfig, MappingStep, fit_views
 from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
-from .policies import POLICIES, Policy, PolicyConfig, Selection, TrainState, register_policy, select, train_state
+from .policies import Policy, PolicyConfig, Selection, TrainState, get_policy, policy_names, register_policy, select, train_state
 from .render import RenderOutput, pair_capacity, render, render_features
 from .report import ReportRun, collect_runs, write_report
 from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
@@ -93,7 +93,8 @@ __all__ = [
     "accumulate",
     "eig_scores",
     "uncertainty_image",
-    "POLICIES",
+    "get_policy",
+    "policy_names",
     "Policy",
     "PolicyConfig",
     "Selection",

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .gaussians import Gaussians
+from .policies import BETA1, BETA2, EPS
 from .risk import environment_mask, masking_radius, obstacle_mask, path_risk
 
 __all__ = ["QUICK_CONFIG", "demo_scene", "main"]
@@ -51,34 +52,38 @@ def _version() -> str:
 
 # ------------------------------------------------------------------------------------ progress
 class Progress:
-    """Progress of a run on ``stream``: one bar rewritten in place on a terminal, plain lines otherwise."""
+    """Progress of a run on ``stream``: a tqdm bar on a terminal, one plain line per phase otherwise."""
 
-    def __init__(self, stream=None, *, label: str = "", width: int = 24, unit: str = "step"):
+    def __init__(self, stream=None, *, label: str = "", unit: str = "step"):
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.label, self.width, self.unit, self.t0 = label, width, unit, time.perf_counter()
-        self._open = False
+        self.label, self.unit, self.t0 = label, unit, time.perf_counter()
+        self._bar = None
 
     def __call__(self, step: int, total: int, phase: str, detail: str | None = None) -> None:
         """Report ``phase`` of ``step`` of ``total``; ``detail`` (within a phase) only updates a terminal's bar."""
-        t = time.perf_counter() - self.t0
-        head = f"{self.label}: " if self.label else ""
         if self.tty:
-            filled = round(self.width * step / max(total, 1))
-            bar = "#" * filled + "-" * (self.width - filled)
-            more = f": {detail}" if detail else ""
-            self.stream.write(f"\r\x1b[K{head}[{bar}] {self.unit} {min(step, total)}/{total} {phase}{more} ({t:.0f} s)")
-            self._open = True
+            from tqdm import tqdm
+
+            if self._bar is None:
+                self._bar = tqdm(
+                    total=total, desc=self.label or None, unit=self.unit, file=self.stream, dynamic_ncols=True,
+                    bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} " + self.unit + "s [{elapsed}] {postfix}",
+                )  # fmt: skip
+            self._bar.total, self._bar.n = total, min(step, total)
+            self._bar.set_postfix_str(phase + (f": {detail}" if detail else ""), refresh=False)
+            self._bar.refresh()
         elif detail is None:
+            head = f"{self.label}: " if self.label else ""
+            t = time.perf_counter() - self.t0
             self.stream.write(f"{head}{self.unit} {min(step, total)}/{total}: {phase} ({t:.0f} s)\n")
-        self.stream.flush()
+            self.stream.flush()
 
     def close(self) -> None:
-        """End the bar's line (terminal only)."""
-        if self._open:
-            self.stream.write("\n")
-            self.stream.flush()
-            self._open = False
+        """End the bar (terminal only)."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
 
 
 # ------------------------------------------------------------------------------------ raem run
@@ -122,13 +127,12 @@ def _describe(config) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from . import config as _config
-    from .experiment import ExperimentConfig, run_experiment
+    from .experiment import ExperimentConfig, dump_experiment_config, run_experiment
 
     config = _load(args.config, args.set or [])
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
     _check_out(out)
-    if _config.dump_config(config) == _config.dump_config(ExperimentConfig()):
+    if dump_experiment_config(config) == dump_experiment_config(ExperimentConfig()):
         head = f"raem run: {args.config}: every value is the default, the paper's full protocol (tens of minutes)"
     else:
         head = f"raem run: {args.config}"
@@ -139,11 +143,11 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     m = results.metrics
-    _print_w2_table({config.policy.name: m}, m["d_hat"])
-    sizes = ", ".join(str(s) for s in m["mask_sizes_stage2"]) or "none"
-    print(f"stage-2 mask sizes ({config.policy.name}): {sizes}; empty at steps {m['mask_empty_steps'] or 'none'}")
-    print(f"coverage of the obstacle surface near the path: {m['coverage']:.1%}; {m['num_gaussians']} Gaussians")
-    w = m["wall_s"]
+    _print_w2_table({config.policy.name: m}, m.d_hat)
+    sizes = ", ".join(str(s) for s in m.mask_sizes_stage2) or "none"
+    print(f"stage-2 mask sizes ({config.policy.name}): {sizes}; empty at steps {m.mask_empty_steps or 'none'}")
+    print(f"coverage of the obstacle surface near the path: {m.coverage:.1%}; {m.num_gaussians} Gaussians")
+    w = m.wall_s
     phases = ", ".join(f"{p} {w[p]:.1f} s" for p in ("sample", "score", "oracle", "capture", "fit", "evaluate", "plots") if p in w)
     print(f"wall time per phase (all steps, resumed parts included): {phases}; this invocation {w['run']:.1f} s")
     print(f"run directory: {out}")
@@ -155,9 +159,9 @@ def _print_w2_table(metrics_by_policy: dict, d_hat) -> None:
     names = list(metrics_by_policy)
     print(f"{'k':>3} {'d_hat [m]':>10} " + " ".join(f"{'W2 ' + n:>20}" for n in names))
     for k, d in enumerate(d_hat):
-        print(f"{k:>3} {d:10.4f} " + " ".join(f"{_num(metrics_by_policy[n]['w2_per_waypoint'][k]):>20}" for n in names))
-    print(f"{'mean':>3} {'':>10} " + " ".join(f"{_num(metrics_by_policy[n]['w2_mean']):>20}" for n in names))
-    print(f"{'joint':>3}{'':>10} " + " ".join(f"{_num(metrics_by_policy[n]['w2_joint']):>20}" for n in names))
+        print(f"{k:>3} {d:10.4f} " + " ".join(f"{_num(metrics_by_policy[n].w2_per_waypoint[k]):>20}" for n in names))
+    print(f"{'mean':>3} {'':>10} " + " ".join(f"{_num(metrics_by_policy[n].w2_mean):>20}" for n in names))
+    print(f"{'joint':>3}{'':>10} " + " ".join(f"{_num(metrics_by_policy[n].w2_joint):>20}" for n in names))
 
 
 def _num(x) -> str:
@@ -232,7 +236,7 @@ def _demo(args: argparse.Namespace) -> int:
     if args.toy:
         return _toy_demo(args)
     from .experiment import run_experiment
-    from .experiment.protocol import PAPER_BETA1
+    from .policies import BETA1 as PAPER_BETA1  # noqa: N811 (the paper's value, beside the config's)
 
     if not QUICK_CONFIG.is_file():
         raise ValueError(f"the demo's config is missing: {QUICK_CONFIG} (run from a checkout of raem_jax)")
@@ -251,7 +255,7 @@ def _demo(args: argparse.Namespace) -> int:
         f"+ {base.protocol.stage2_views} stage-2 views, {base.protocol.stage1_candidates} candidates per step, "
         f"{base.mapping.iterations} mapping iterations per view"
     )
-    beta1 = configs["raem_fisherrf"].policy.beta1
+    beta1 = configs["raem_fisherrf"].policy.policy().beta1
     if beta1 != PAPER_BETA1:
         print(
             f"note: beta1 = {beta1}, not the paper's {PAPER_BETA1} (quick.toml says why): r_mask = beta1 exp(-alpha_k) "
@@ -268,13 +272,13 @@ def _demo(args: argparse.Namespace) -> int:
         finally:
             bar.close()
     m0 = metrics[DEMO_POLICIES[0]]
-    print(f"W2 per waypoint [m] after all {m0['views']} views (stage 2 of raem_fisherrf started from fisherrf's stage 1):")
-    _print_w2_table(metrics, m0["d_hat"])
+    print(f"W2 per waypoint [m] after all {m0.views} views (stage 2 of raem_fisherrf started from fisherrf's stage 1):")
+    _print_w2_table(metrics, m0.d_hat)
     mr = metrics["raem_fisherrf"]
     print(f"RaEM mask M(p) at each stage-2 step of raem_fisherrf (beta1 = {beta1}; with the paper's {PAPER_BETA1}):")
     stage2_steps = list(range(base.protocol.stage1_views + 1, base.protocol.num_steps))
-    for step, size, paper in zip(stage2_steps, mr["mask_sizes_stage2"], mr["raem_mask_sizes_paper_stage2"]):
-        note = "  (empty: fell back to the unmasked FisherRF score)" if step in mr["mask_empty_steps"] else ""
+    for step, size, paper in zip(stage2_steps, mr.mask_sizes_stage2, mr.raem_mask_sizes_paper_stage2):
+        note = "  (empty: fell back to the unmasked FisherRF score)" if step in mr.mask_empty_steps else ""
         print(f"  step {step}: {size} Gaussians (beta1 = {PAPER_BETA1}: {paper}){note}")
     for name in DEMO_POLICIES:
         print(f"run directory ({name}): {dirs[name]}")
@@ -398,9 +402,9 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", metavar="DIR", help="write the two run directories here (default: a fresh temporary folder)")
     demo.add_argument("--set", metavar="KEY=VALUE", action="append", help="override a key of the quick config (repeatable)")
     demo.add_argument("--toy", action="store_true", help="only the risk table, on a few dozen hand-placed Gaussians")
-    demo.add_argument("--eps", type=_finite_float, default=0.1, help="(--toy) AV@R confidence level in (0, 1) (default 0.1)")
-    demo.add_argument("--beta1", type=_finite_float, default=0.2, help="(--toy) masking radius scale beta_1 (default 0.2)")
-    demo.add_argument("--beta2", type=_finite_float, default=1.0, help="(--toy) masking radius decay beta_2 (default 1.0)")
+    demo.add_argument("--eps", type=_finite_float, default=EPS, help=f"(--toy) AV@R confidence level in (0, 1) (default {EPS})")
+    demo.add_argument("--beta1", type=_finite_float, default=BETA1, help=f"(--toy) masking radius scale beta_1 (default {BETA1})")
+    demo.add_argument("--beta2", type=_finite_float, default=BETA2, help=f"(--toy) masking radius decay beta_2 (default {BETA2})")
     demo.add_argument("--seed", type=int, default=0, help="(--toy) seed of the built-in toy scene (default 0)")
     demo.set_defaults(func=_demo)
 
@@ -409,9 +413,9 @@ def _parser() -> argparse.ArgumentParser:
                           "of a 3DGS PLY map made by any tool, along the waypoints of a CSV or JSON path file.")
     risk.add_argument("map", metavar="MAP.ply", help="a 3DGS PLY (the reference layout; anisotropic covariances are used)")
     risk.add_argument("--path", required=True, metavar="PATH.csv", help="waypoints (CSV x,y,z per line, or JSON), in the map's frame")
-    risk.add_argument("--eps", type=_finite_float, default=0.1, help="AV@R confidence level in (0, 1) (default 0.1)")
-    risk.add_argument("--beta1", type=_finite_float, default=0.2, help="masking radius scale beta_1 (default 0.2)")
-    risk.add_argument("--beta2", type=_finite_float, default=1.0, help="masking radius decay beta_2 (default 1.0)")
+    risk.add_argument("--eps", type=_finite_float, default=EPS, help=f"AV@R confidence level in (0, 1) (default {EPS})")
+    risk.add_argument("--beta1", type=_finite_float, default=BETA1, help=f"masking radius scale beta_1 (default {BETA1})")
+    risk.add_argument("--beta2", type=_finite_float, default=BETA2, help=f"masking radius decay beta_2 (default {BETA2})")
     risk.add_argument("--up", default="z", help="the map's up axis: x, y, z, -x, -y, -z (default z)")
     risk.add_argument("--scale", type=_finite_float, default=1.0, help="map and path units to meters (default 1)")
     risk.add_argument("--floor-height", type=_finite_float, default=None, help="world floor height in meters: Gaussians at or below it + margin are not obstacles (default: no floor rule)")
@@ -442,21 +446,22 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cli_words(message: str) -> str:
-    """A library error in the command line's words: ``force=True`` is ``--force`` here."""
-    from .experiment.rundir import FORCE_HINT
+    """A library error in the command line's words: ``force=True`` is ``--force`` here, ``stage1_from`` ``--stage1-from``."""
+    from .experiment.rundir import FORCE_HINT, OTHER_OUT
 
-    return message.replace(FORCE_HINT, "use --force to start it afresh")
+    message = message.replace(FORCE_HINT, "use --force to start it afresh").replace(OTHER_OUT, "choose another --out")
+    return message.replace("stage1_from", "--stage1-from")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``raem`` console script; returns the exit status.
 
-    Arguments:
-        argv: the arguments (default ``sys.argv[1:]``).
+    **Arguments:**
 
-    Returns:
-        0 on success, 2 for bad input (one line on stderr), 130 when interrupted (with ``argv``
-        None, the process's own command line, a further Ctrl-C is then ignored while it exits).
+    - ``argv``: the arguments (default ``sys.argv[1:]``).
+
+    **Returns:** 0 on success, 2 for bad input (one line on stderr), 130 when interrupted (with ``argv``
+    None, the process's own command line, a further Ctrl-C is then ignored while it exits).
     """
     args = _parser().parse_args(argv)
     try:

@@ -91,7 +91,7 @@ def _convert(value: Any, tp, where: str):
 
 
 def _build(cls: type[T], table: Mapping, where: str) -> T:
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.metadata.get("toml", True)}
     unknown = sorted(set(table) - set(fields))
     if unknown:
         raise ConfigError(
@@ -148,7 +148,9 @@ def read_toml(source: str | os.PathLike | Mapping | None) -> Mapping:
 def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None, *, section: str | None = None) -> T:
     """Build the frozen dataclass ``cls`` from a TOML file, a TOML string or a mapping, strictly.
 
-    ``None`` gives the defaults. ``section`` picks one table of the document (e.g. ``"risk"``).
+    ``None`` gives the defaults. ``section`` picks one table of the document (e.g. ``"risk"``, or
+    ``"policy.raem_fisherrf"`` for a nested one). A field with ``metadata={"toml": False}`` is not
+    a config key: TOML cannot set it and :func:`dump_config` leaves it out.
     A string is TOML text when it holds a newline, an ``=`` or a table header, and a file name
     otherwise (any suffix; the file is read as TOML).
     """
@@ -156,9 +158,10 @@ def load_config(cls: type[T], source: str | os.PathLike | Mapping | None = None,
         raise TypeError(f"load_config: {cls!r} is not a dataclass type")
     table = read_toml(source)
     if section is not None:
-        if section not in table:
-            raise ConfigError(f"config has no [{section}] table")
-        table = table[section]
+        for part in section.split("."):
+            if not isinstance(table, Mapping) or part not in table:
+                raise ConfigError(f"config has no [{section}] table")
+            table = table[part]
     return _build(cls, table, section or "")
 
 
@@ -180,6 +183,8 @@ def dump_config(config, *, section: str | None = None) -> str:
     lines: list[str] = []
     tables: list[tuple[str, Any]] = []
     for f in dataclasses.fields(config):
+        if not f.metadata.get("toml", True):
+            continue
         v = getattr(config, f.name)
         if dataclasses.is_dataclass(v):
             tables.append((f.name, v))

@@ -1,15 +1,18 @@
 """Next-best-view policies behind one interface (SPEC 7, 8): FisherRF, RaEM and the ablations.
 
-A policy is one small registered object (:class:`Policy`, modeled on gsplat's strategies) with one
-signature: :meth:`Policy.radii` says where its mask M(p) reaches (``None``: unmasked) and
-:meth:`Policy.score` scores the candidates. Adding a policy is one subclass and one
-:func:`register_policy` call. :func:`select` scores every candidate camera with the named (or
-given) policy and returns a :class:`Selection` ``(index, scores, mask_size, fallback)``:
+A policy is one small registered frozen object (:class:`Policy`, modeled on gsplat's strategies)
+holding its own parameters (``RaEMFisherRF(beta1=0.5)``), the name of the policy that runs its
+stage 1 and its TOML table ``[policy.<name>]``; it has one signature: :meth:`Policy.radii` says
+where its mask M(p) reaches (``None``: unmasked) and :meth:`Policy.score` scores the candidates.
+Adding a policy is one frozen dataclass subclass and one :func:`register_policy` call, in any
+module (an experiment config names the module in ``policy.modules``). :func:`select` scores every
+candidate camera with the named (or given) policy and returns a :class:`Selection` ``(index,
+scores, mask_size, fallback)``:
 
 =====================  =========================================================================
 ``fisherrf``           EIG over all Gaussians (:func:`raem_jax.fisher.eig_scores`)
 ``raem_fisherrf``      EIG over M(p), radius ``beta1 exp(-beta2 alpha_k)``, alpha_k the AV@R risk
-``uniform_radius``     EIG over M(p) with the fixed radius ``config.radius`` at every waypoint
+``uniform_radius``     EIG over M(p) with the fixed radius ``radius`` at every waypoint
 ``expected_distance``  EIG over M(p), radius ``beta1 exp(-beta2 E[d]_k)`` (E[d] instead of AV@R)
 ``ray_entropy``        sum over pixels of ``-sum_k w^_k log w^_k``, ``w^ = w / sum w``
 ``raem_ray_entropy``   the same with only the masked Gaussians' weights, renormalized among them
@@ -31,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +48,12 @@ from .gaussians import Gaussians
 from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
 
 __all__ = [
-    "POLICIES",
+    "BETA1",
+    "BETA2",
+    "EPS",
+    "LAM",
+    "ORACLE_SUBSET",
+    "RADIUS",
     "EMPTY_MASK",
     "ENTROPY_NOISE",
     "GroundTruth",
@@ -67,34 +75,39 @@ __all__ = [
 
 
 
+#: The paper's defaults, one constant each: the AV@R level, RaEM's radius ``beta1 exp(-beta2 alpha)``,
+#: the uniform-radius ablation's radius (m), FisherRF's EIG prior (relative to J^T J) and the
+#: oracle's candidates per step.
+EPS, BETA1, BETA2, RADIUS, LAM, ORACLE_SUBSET = 0.1, 0.2, 1.0, 1.0, 0.1, 16
+
+
 @dataclasses.dataclass(frozen=True)
 class PolicyConfig:
-    """Parameters of the policies (paper defaults): AV@R level, RaEM radius, floor, EIG prior."""
+    """What every policy shares: the risk (AV@R level, floor and obstacle rules) and the scoring (EIG prior, scale).
 
-    eps: float = 0.1  # AV@R confidence level
-    beta1: float = 0.2  # r_mask = beta1 exp(-beta2 alpha)
-    beta2: float = 1.0
-    radius: float = 1.0  # the uniform-radius ablation (m)
+    A policy's own parameters (RaEM's ``beta1``, ``beta2``, the ablation's ``radius``, ...) are
+    fields of the policy object itself (:class:`Policy`).
+    """
+
+    eps: float = EPS  # AV@R confidence level
     floor_height: float | None = None  # None: no floor rule (aerial paths)
     floor_margin: float = 0.05
     min_opacity: float = 0.0  # obstacle opacity threshold (off by default)
-    lam: float = 0.1  # EIG prior, relative to J^T J (fisher module docstring)
+    lam: float = LAM  # EIG prior, relative to J^T J (fisher module docstring)
     depth_weight: float = 0.0  # adds depth_weight (dD/dw)^2 to every Fisher diagonal
     scale: float = 1.0  # score candidates at this fraction of their resolution
     chunk: int = fisher.DEFAULT_CHUNK  # views per compiled chunk
-    oracle_subset: int = 16  # candidates the oracle diagnostic captures and fits per step
 
     def __post_init__(self):
         fn = "PolicyConfig"
         check_number(fn, "eps", self.eps, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
-        for name in ("beta1", "lam", "scale"):
+        for name in ("lam", "scale"):
             check_number(fn, name, getattr(self, name), lo=0.0, lo_open=True)
-        for name in ("beta2", "radius", "floor_margin", "min_opacity", "depth_weight"):
+        for name in ("floor_margin", "min_opacity", "depth_weight"):
             check_number(fn, name, getattr(self, name), lo=0.0)
         if self.floor_height is not None:
             check_number(fn, "floor_height", self.floor_height)
         check_positive_int(fn, "chunk", self.chunk)
-        check_positive_int(fn, "oracle_subset", self.oracle_subset)
 
 
 class GroundTruth(NamedTuple):
@@ -102,11 +115,14 @@ class GroundTruth(NamedTuple):
 
     ``true_w2(indices)`` captures each listed candidate, fits it on a copy of the current map and
     returns the mean W2 (m) of the resulting risk estimate against the ground truth, one per index.
-    The experiment supplies it (:mod:`raem_jax.experiment`); a policy never sees it.
+    ``picks``: the configured policies whose choices the oracle always tries (None: the registered
+    defaults of :attr:`Oracle.uses`). The experiment supplies it (:mod:`raem_jax.experiment`); a
+    policy never sees it.
     """
 
     path: Waypoints
     true_w2: Callable[[Sequence[int]], Float[np.ndarray, " s"]]
+    picks: tuple[Policy, ...] | None = None
 
 
 class TrainState(NamedTuple):
@@ -227,18 +243,25 @@ def ray_entropy_scores(
 ENTROPY_NOISE = 64
 
 
+@dataclasses.dataclass(frozen=True)
 class Policy:
-    """A next-best-view policy: where its mask reaches and how it scores candidates.
+    """A next-best-view policy: a small frozen object holding its own parameters (its TOML table).
 
     Subclasses set :attr:`name` and override :meth:`score` (and :meth:`radii` for a masked policy);
-    :func:`register_policy` makes them selectable by name. Both methods take the same arguments in
-    every policy, so :func:`select` treats them alike.
+    their dataclass fields are their parameters, read from the table ``[policy.<name>]`` of an
+    experiment config. :func:`register_policy` makes them selectable by name. Both methods take the
+    same arguments in every policy, so :func:`select` treats them alike; ``config`` carries what
+    every policy shares (:class:`PolicyConfig`).
     """
 
     #: The name :func:`select` knows the policy by.
-    name: str = ""
+    name: ClassVar[str] = ""
+    #: The policy of its family that runs stage 1 (the unmasked member); None: the policy itself.
+    stage1: ClassVar[str | None] = None
+    #: Other registered policies whose choices this one consults (their parameters are part of its run).
+    uses: ClassVar[tuple[str, ...]] = ()
     #: True for a diagnostic that reads the ground truth (the ``oracle``), reported apart from the policies.
-    diagnostic: bool = False
+    diagnostic: ClassVar[bool] = False
 
     def radii(self, gaussians: Gaussians, path, obstacles, config: PolicyConfig):
         """Masking radius per waypoint (K,) or a scalar for M(p); ``None`` for an unmasked policy."""
@@ -261,8 +284,20 @@ class Policy:
         """Whether the policy restricts its score to M(p) (it overrides :meth:`radii`)."""
         return type(self).radii is not Policy.radii
 
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r})"
+    @property
+    def stage1_name(self) -> str:
+        """The name of the policy that runs stage 1 for this one (:attr:`stage1`, else its own)."""
+        return type(self).stage1 or self.name
+
+    @property
+    def params(self) -> dict:
+        """The policy's parameters by name (its dataclass fields)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @property
+    def column(self) -> str:
+        """The report's column of a run of this policy: its name, then its parameters."""
+        return " ".join([self.name, ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.params.items())]).strip()
 
 
 class _EIG(Policy):
@@ -283,6 +318,8 @@ class _EIG(Policy):
 class _RayEntropy(Policy):
     """Sum over pixels of the ray entropy of the normalized weights (:func:`ray_entropy_scores`)."""
 
+    stage1 = "ray_entropy"
+
     def score(self, gaussians, cameras, state, key, mask, config):
         return ray_entropy_scores(gaussians, cameras, mask=mask, scale=config.scale, chunk=config.chunk)
 
@@ -295,21 +332,29 @@ class _RayEntropy(Policy):
         return scores > ENTROPY_NOISE * np.finfo(scores.dtype).eps * pixels
 
 
-def _avar_radii(gaussians, path, obstacles, config, *, expected: bool = False):
-    """RaEM's radius ``beta1 exp(-beta2 alpha_k)``, alpha_k the AV@R risk (or E[d] with ``expected``)."""
-    if expected:  # AV@R with sigma = 0 is E[d]
-        spread = jnp.zeros(gaussians.capacity, gaussians.dtype)
-        alpha, _ = risk.path_risk(path, gaussians.means, spread, config.eps, obstacle_mask=obstacles)
-    else:  # the Gaussians themselves: full covariances where the map has them
+@dataclasses.dataclass(frozen=True)
+class _RadiusOfRisk(Policy):
+    """A mask of radius ``beta1 exp(-beta2 r_k)`` per waypoint, r_k a per-waypoint risk (:meth:`risk`)."""
+
+    beta1: float = BETA1
+    beta2: float = BETA2
+
+    def __post_init__(self):
+        check_number(type(self).__name__, "beta1", self.beta1, lo=0.0, lo_open=True)
+        check_number(type(self).__name__, "beta2", self.beta2, lo=0.0)
+
+    def risk(self, gaussians, path, obstacles, config):
+        """alpha_k, the AV@R risk of each waypoint (full covariances where the map has them)."""
         alpha, _ = risk.path_risk(path, gaussians, eps=config.eps, obstacle_mask=obstacles)
-    return risk.masking_radius(alpha, config.beta1, config.beta2)
-
-
-class _RaEMMask(Policy):
-    """The RaEM mask: M(p) with the radius ``beta1 exp(-beta2 alpha_k)``, alpha_k the AV@R risk."""
+        return alpha
 
     def radii(self, gaussians, path, obstacles, config):
-        return _avar_radii(gaussians, path, obstacles, config)
+        return risk.masking_radius(self.risk(gaussians, path, obstacles, config), self.beta1, self.beta2)
+
+    @property
+    def column(self) -> str:
+        """``<name> b1=<beta1>``, with ``,b2=<beta2>`` when beta2 is not the paper's."""
+        return f"{self.name} b1={self.beta1:g}" + ("" if self.beta2 == BETA2 else f",b2={self.beta2:g}")
 
 
 class FisherRF(_EIG):
@@ -318,28 +363,50 @@ class FisherRF(_EIG):
     name = "fisherrf"
 
 
-class RaEMFisherRF(_RaEMMask, _EIG):
+@dataclasses.dataclass(frozen=True)
+class RaEMFisherRF(_RadiusOfRisk, _EIG):
     """EIG over M(p), radius ``beta1 exp(-beta2 alpha_k)``."""
 
     name = "raem_fisherrf"
+    stage1 = "fisherrf"
 
 
+@dataclasses.dataclass(frozen=True)
 class UniformRadius(_EIG):
-    """EIG over M(p) with the fixed radius ``config.radius`` at every waypoint."""
+    """EIG over M(p) with the fixed radius ``radius`` (m) at every waypoint."""
 
     name = "uniform_radius"
+    stage1 = "fisherrf"
+    radius: float = RADIUS
+
+    def __post_init__(self):
+        check_number(type(self).__name__, "radius", self.radius, lo=0.0)
 
     def radii(self, gaussians, path, obstacles, config):
-        return config.radius
+        return self.radius
+
+    @property
+    def column(self) -> str:
+        return f"{self.name} r={self.radius:g}"
 
 
-class ExpectedDistance(_EIG):
-    """EIG over M(p), radius ``beta1 exp(-beta2 E[d]_k)``."""
+@dataclasses.dataclass(frozen=True)
+class ExpectedDistance(_RadiusOfRisk, _EIG):
+    """EIG over M(p), radius ``beta1 exp(-beta2 E[d]_k)`` (E[d] instead of AV@R)."""
 
     name = "expected_distance"
+    stage1 = "fisherrf"
 
-    def radii(self, gaussians, path, obstacles, config):
-        return _avar_radii(gaussians, path, obstacles, config, expected=True)
+    def risk(self, gaussians, path, obstacles, config):
+        """E[d]_k: the AV@R with every sigma 0."""
+        spread = jnp.zeros(gaussians.capacity, gaussians.dtype)
+        alpha, _ = risk.path_risk(path, gaussians.means, spread, config.eps, obstacle_mask=obstacles)
+        return alpha
+
+    @property
+    def column(self) -> str:
+        """The name alone at the paper's beta1 and beta2 (Table II's column), else with them."""
+        return self.name if (self.beta1, self.beta2) == (BETA1, BETA2) else super().column
 
 
 class RayEntropy(_RayEntropy):
@@ -348,7 +415,8 @@ class RayEntropy(_RayEntropy):
     name = "ray_entropy"
 
 
-class RaEMRayEntropy(_RaEMMask, _RayEntropy):
+@dataclasses.dataclass(frozen=True)
+class RaEMRayEntropy(_RadiusOfRisk, _RayEntropy):
     """Ray entropy of the masked Gaussians' weights, renormalized among them."""
 
     name = "raem_ray_entropy"
@@ -365,19 +433,31 @@ class Random(Policy):
         return jax.random.uniform(key, (cameras.batch_shape[0],), dtype=gaussians.dtype)
 
 
+@dataclasses.dataclass(frozen=True)
 class Oracle(Policy):
     """The headroom diagnostic, never a method: the candidate whose capture and fit give the lowest true W2.
 
-    It tries ``config.oracle_subset`` candidates of the step: FisherRF's own pick and RaEM-FisherRF's
-    (with the config's radius), then candidates drawn uniformly without replacement with ``key``,
-    each captured and fitted on a copy of the map (:class:`GroundTruth`). Its score is ``-W2`` on
-    that subset and ``-inf`` elsewhere, so :func:`select` keeps the subset's lowest W2. It bounds
-    what a policy can gain from the step's candidates; it is reported apart from the policies.
+    It tries ``subset`` candidates of the step: the picks of the policies it :attr:`uses`
+    (FisherRF's and RaEM-FisherRF's, configured as the run configures them, :class:`GroundTruth`),
+    then candidates drawn uniformly without replacement with ``key``, each captured and fitted on a
+    copy of the map. Its score is ``-W2`` on that subset and ``-inf`` elsewhere, so :func:`select`
+    keeps the subset's lowest W2. It bounds what a policy can gain from the step's candidates; it
+    is reported apart from the policies.
     """
 
     name = "oracle"
+    stage1 = "fisherrf"
+    uses = ("fisherrf", "raem_fisherrf")
     #: A diagnostic with access to the ground truth, not a policy a robot could run.
     diagnostic = True
+    subset: int = ORACLE_SUBSET
+
+    def __post_init__(self):
+        check_positive_int(type(self).__name__, "subset", self.subset)
+
+    @property
+    def column(self) -> str:
+        return self.name
 
     def score(self, gaussians, cameras, state, key, mask, config):
         gt = None if state is None else state.ground_truth
@@ -386,10 +466,11 @@ class Oracle(Policy):
         if key is None:
             raise ValueError("select: the oracle diagnostic needs a PRNG key (its random subset)")
         c = cameras.batch_shape[0]
-        own = [select(p, gaussians, gt.path, cameras, state, key, config=config).index for p in ("fisherrf", "raem_fisherrf")]
+        picks = gt.picks if gt.picks is not None else tuple(get_policy(p) for p in self.uses)
+        own = [select(p, gaussians, gt.path, cameras, state, key, config=config).index for p in picks]
         subset = list(dict.fromkeys(own))
         rest = np.setdiff1d(np.arange(c), subset)
-        extra = max(0, min(config.oracle_subset, c) - len(subset))
+        extra = max(0, min(self.subset, c) - len(subset))
         order = np.asarray(jax.random.permutation(key, len(rest)))
         subset += sorted(int(i) for i in rest[order[:extra]])
         w2 = np.asarray(gt.true_w2(subset), np.float64)
@@ -402,14 +483,16 @@ _REGISTRY: dict[str, Policy] = {}
 
 
 def register_policy(policy: Policy) -> Policy:
-    """Make ``policy`` (an instance) selectable by its name; returns it. A name is registered once."""
-    if not isinstance(policy, Policy) or not policy.name:
-        raise TypeError(f"register_policy: expected a named Policy instance, got {policy!r}")
+    """Make ``policy`` (an instance: its fields are the defaults of its parameters) selectable by name; returns it.
+
+    A name is registered once. Its parameters must be config values (numbers, strings, booleans
+    or tuples of them), so that ``[policy.<name>]`` tables can set them.
+    """
+    if not isinstance(policy, Policy) or not policy.name or not dataclasses.is_dataclass(policy):
+        raise TypeError(f"register_policy: expected an instance of a named Policy subclass, got {policy!r}")
     if policy.name in _REGISTRY:
         raise ValueError(f"register_policy: a policy named {policy.name!r} is already registered")
     _REGISTRY[policy.name] = policy
-    global POLICIES
-    POLICIES = tuple(_REGISTRY)
     return policy
 
 
@@ -419,7 +502,7 @@ def policy_names() -> tuple[str, ...]:
 
 
 def get_policy(policy: str | Policy) -> Policy:
-    """The registered policy of that name (a :class:`Policy` is returned as is)."""
+    """The registered policy of that name, with its default parameters (a :class:`Policy` is returned as is)."""
     if isinstance(policy, Policy):
         return policy
     if policy not in _REGISTRY:
@@ -427,8 +510,6 @@ def get_policy(policy: str | Policy) -> Policy:
     return _REGISTRY[policy]
 
 
-#: Names of the built-in policies (a snapshot; :func:`policy_names` includes later registrations).
-POLICIES: tuple[str, ...] = ()
 for _policy in (FisherRF(), RaEMFisherRF(), UniformRadius(), ExpectedDistance(), RayEntropy(), RaEMRayEntropy(), Random(), Oracle()):
     register_policy(_policy)
 del _policy
@@ -460,23 +541,23 @@ def select(
 ) -> Selection:
     """Score ``candidates`` with a policy and pick the best (SPEC 7, 8).
 
-    Arguments:
-        name: a registered policy name (:func:`policy_names`) or a :class:`Policy`.
-        gaussians: the current map.
-        path: the payload robot's waypoints (K, 3).
-        candidates: the candidate views: a list of cameras or a stacked camera.
-        state: H_train and the captured views, needed by the Fisher policies; when its
-            ``h_train`` is None it is accumulated from its ``cameras`` on ``gaussians``.
-        key: a PRNG key, needed by ``random``.
-        config: the policies' parameters (:class:`PolicyConfig`).
+    **Arguments:**
 
-    Returns:
-        ``Selection(index, scores, mask_size, fallback, mask_seen)``: the best candidate (ties to the lowest
-        index), every candidate's score (C,), the number of Gaussians the score is restricted to
-        (|M(p)|, or every active one for an unmasked policy) and, when the policy fell back to its
-        unmasked score, why: :data:`EMPTY_MASK` (``mask_size`` is then 0) or :data:`UNSEEN_MASK`
-        (no candidate's masked score rose above the noise floor); ``scores`` are then the unmasked ones.
-        ``mask_seen``: how many candidates see M(p) (None for an unmasked policy or an empty mask).
+    - ``name``: a registered policy name (:func:`policy_names`) or a :class:`Policy`.
+    - ``gaussians``: the current map.
+    - ``path``: the payload robot's waypoints (K, 3).
+    - ``candidates``: the candidate views: a list of cameras or a stacked camera.
+    - ``state``: H_train and the captured views, needed by the Fisher policies; when its
+      ``h_train`` is None it is accumulated from its ``cameras`` on ``gaussians``.
+    - ``key``: a PRNG key, needed by ``random``.
+    - ``config``: the policies' parameters (:class:`PolicyConfig`).
+
+    **Returns:** ``Selection(index, scores, mask_size, fallback, mask_seen)``: the best candidate (ties to the lowest
+    index), every candidate's score (C,), the number of Gaussians the score is restricted to
+    (|M(p)|, or every active one for an unmasked policy) and, when the policy fell back to its
+    unmasked score, why: :data:`EMPTY_MASK` (``mask_size`` is then 0) or :data:`UNSEEN_MASK`
+    (no candidate's masked score rose above the noise floor); ``scores`` are then the unmasked ones.
+    ``mask_seen``: how many candidates see M(p) (None for an unmasked policy or an empty mask).
     """
     policy = get_policy(name)
     if not isinstance(gaussians, Gaussians):

@@ -9,11 +9,11 @@ A sweep file names a base config and the axes that vary::
     "scene.name" = ["default", "office"]
     seed = [0, 1, 2]
     [zip]                                    # optional: advanced together, crossed with the grid
-    "policy.beta1" = [0.5, 1.0]
-    "policy.beta2" = [1.0, 0.5]
+    "policy.raem_fisherrf.beta1" = [0.5, 1.0]
+    "policy.raem_fisherrf.beta2" = [1.0, 0.5]
     [[variants]]                             # optional: alternatives, crossed with grid and zip
     "policy.name" = "uniform_radius"
-    "policy.radius" = 0.5
+    "policy.uniform_radius.radius" = 0.5
     [[variants]]
     "policy.name" = "expected_distance"
 
@@ -52,7 +52,6 @@ import csv
 import dataclasses
 import io
 import itertools
-import json
 import math
 import multiprocessing
 import os
@@ -67,7 +66,9 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from . import config as _config
-from .experiment import ExperimentConfig, load_experiment_config, run_experiment, stage1_key
+from .experiment import ExperimentConfig, dump_experiment_config, load_experiment_config, run_experiment, stage1_key
+from .experiment.config import upgrade_record
+from .experiment.records import RunMetrics
 from .experiment.rundir import atomic_write_text, dumps
 
 __all__ = ["Sweep", "SweepError", "SweepRun", "load_sweep", "run_sweep"]
@@ -171,14 +172,14 @@ def _run_name(values, short) -> str:
 def load_sweep(source) -> Sweep:
     """Expand a sweep file into its runs, each with its config loaded strictly.
 
-    Arguments:
-        source: the sweep file (TOML, see the module docstring).
+    **Arguments:**
 
-    Returns:
-        The :class:`Sweep`. Raises :class:`SweepError` naming the problem: a top-level key other
-        than ``base``, ``set``, ``grid``, ``zip`` and ``variants``; an axis that is not a non-empty list;
-        zip lists of unequal lengths; a key set twice; an unknown config key or a bad value in any
-        run (with the run's name); an unknown procedural scene; two runs of the same config.
+    - ``source``: the sweep file (TOML, see the module docstring).
+
+    **Returns:** The :class:`Sweep`. Raises :class:`SweepError` naming the problem: a top-level key other
+    than ``base``, ``set``, ``grid``, ``zip`` and ``variants``; an axis that is not a non-empty list;
+    zip lists of unequal lengths; a key set twice; an unknown config key or a bad value in any
+    run (with the run's name); an unknown procedural scene; two runs of the same config.
     """
     path = Path(source)
     if path.is_dir():
@@ -240,7 +241,7 @@ def load_sweep(source) -> Sweep:
             raise SweepError(f"{path}: run {name}: scene.name: unknown procedural scene {config.scene.name!r}; choose one of {', '.join(scene_names())}")
         if name in names:
             raise SweepError(f"{path}: two runs are both named {name!r}; give the values distinct spellings")
-        text = _config.dump_config(config)
+        text = dump_experiment_config(config)
         if text in texts:
             raise SweepError(f"{path}: runs {texts[text]} and {name} have the same config")
         names[name], texts[text] = True, name
@@ -298,15 +299,16 @@ def _execute_in_pool(task: dict) -> dict:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _metrics_fields(m: Mapping) -> dict:
+def _metrics_fields(m: RunMetrics) -> dict:
+    """The summary row's fields of a finished run's metrics."""
     return {
-        "scene": m.get("scene"),
-        "policy": m.get("policy"),
-        "seed": m.get("seed"),
-        "w2_mean": m.get("w2_mean"),
-        "w2_joint": m.get("w2_joint"),
-        "mask_empty_steps": list(m.get("mask_empty_steps", [])),
-        "stage2_steps": len(m.get("mask_sizes_stage2", [])),
+        "scene": m.scene,
+        "policy": m.policy,
+        "seed": m.seed,
+        "w2_mean": m.w2_mean,
+        "w2_joint": m.w2_joint,
+        "mask_empty_steps": list(m.mask_empty_steps or []),
+        "stage2_steps": len(m.mask_sizes_stage2 or []),
     }
 
 
@@ -431,13 +433,17 @@ class _RayBackend:
 
 
 # ------------------------------------------------------------------------------------ the sweep
-def _finished(run_dir: Path, config_text: str) -> dict | None:
-    """The metrics of a finished run of ``config_text`` in ``run_dir``, else None."""
+def _finished(run_dir: Path, config: ExperimentConfig, config_text: str) -> RunMetrics | None:
+    """The metrics of a finished run of ``config_text`` in ``run_dir``, else None (a record in an
+    older form of the same config counts, :func:`~raem_jax.experiment.config.upgrade_record`)."""
+    from .experiment import rundir
+
+    upgrade_record(run_dir, config)
     try:
-        if (run_dir / "config.toml").read_text() != config_text:
+        if (run_dir / rundir.CONFIG_FILE).read_text() != config_text:
             return None
-        return json.loads((run_dir / "metrics.json").read_text())
-    except (OSError, json.JSONDecodeError):
+        return rundir.read_metrics(run_dir)
+    except (OSError, rundir.RunDirError):
         return None
 
 
@@ -445,10 +451,11 @@ def _has_stage1(run_dir: Path, config: ExperimentConfig, config_text: str) -> bo
     """Whether ``run_dir`` holds a run of ``config_text`` whose stage 1 is finished (a stage-1 source)."""
     from .experiment import rundir
 
+    upgrade_record(run_dir, config)
     try:
         if (run_dir / rundir.CONFIG_FILE).read_text() != config_text or not rundir.state_path(run_dir, None).is_file():
             return False
-        return len(rundir.read_steps(run_dir)) >= config.protocol.stage1_views + 1
+        return rundir.finished_steps(run_dir) >= config.protocol.stage1_views + 1
     except (OSError, ValueError):
         return False
 
@@ -483,26 +490,48 @@ def run_sweep(
 ) -> list[dict]:
     """Run every run of ``sweep`` into ``out_dir/<run name>/``, skipping finished runs.
 
-    Arguments:
-        sweep: a :class:`Sweep` or a sweep file (:func:`load_sweep`).
-        out_dir: the sweep's output directory (run directories, ``sweep.json``, ``sweep.csv``, ``errors/``).
-        backend: ``"local"`` (a spawn process pool) or ``"ray"``.
-        jobs: at most this many runs at once (the local pool's size).
-        address: the Ray cluster to connect to (``ray`` only; None: a local instance, or the one
-            this process has already started with ``ray.init``).
-        force: passed to :func:`~raem_jax.experiment.run_experiment`: a run directory holding a
-            run of another config is started afresh instead of failing.
-        executor: a ``concurrent.futures`` executor to submit to instead of a fresh pool
-            (``local`` only; e.g. to keep compiled workers warm across sweeps).
-        progress: called as ``progress(done, total, phase)`` once before the first run and after each run.
+    **Arguments:**
 
-    Returns:
-        One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
-        ``skipped`` = finished earlier, ``failed``), ``scene``, ``policy``, ``seed``, ``w2_mean``,
-        ``w2_joint``, ``wall_s``, ``mask_empty_steps``, ``stage2_steps``, ``stage1_from`` (the run
-        whose stage 1 it started from), ``error``. Raises :class:`SweepError` for bad arguments,
-        before any run.
+    - ``sweep``: a :class:`Sweep` or a sweep file (:func:`load_sweep`).
+    - ``out_dir``: the sweep's output directory (run directories, ``sweep.json``, ``sweep.csv``, ``errors/``).
+    - ``backend``: ``"local"`` (a spawn process pool) or ``"ray"``.
+    - ``jobs``: at most this many runs at once (the local pool's size).
+    - ``address``: the Ray cluster to connect to (``ray`` only; None: a local instance, or the one
+      this process has already started with ``ray.init``).
+    - ``force``: passed to :func:`~raem_jax.experiment.run_experiment`: a run directory holding a
+      run of another config is started afresh instead of failing.
+    - ``executor``: a ``concurrent.futures`` executor to submit to instead of a fresh pool
+      (``local`` only; e.g. to keep compiled workers warm across sweeps).
+    - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
+
+    **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
+    ``skipped`` = finished earlier, ``failed``), ``scene``, ``policy``, ``seed``, ``w2_mean``,
+    ``w2_joint``, ``wall_s``, ``mask_empty_steps``, ``stage2_steps``, ``stage1_from`` (the run
+    whose stage 1 it started from), ``error``. Raises :class:`SweepError` for bad arguments,
+    before any run.
     """
+    sweep = _checked(sweep, backend, jobs, address, executor)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"output {out} exists and is not a directory")
+    progress = progress or (lambda done, total, phase: None)
+    plan = _Plan(sweep, out)
+    total, done = len(sweep.runs), plan.finished_earlier
+    plan.write_summary()
+    progress(done, total, f"{total} runs, {done} finished earlier, {len(plan.groups)} stage-1 groups ({backend}, {jobs} at once)")
+    if done == total:
+        return plan.ordered_rows()
+    x64 = None
+    if "jax" in sys.modules:
+        x64 = bool(sys.modules["jax"].config.jax_enable_x64)
+    be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
+    _schedule(plan, be, jobs, force, x64, progress)
+    plan.write_summary()
+    return plan.ordered_rows()
+
+
+def _checked(sweep, backend: str, jobs, address, executor) -> Sweep:
+    """The sweep (loaded from its file when a path is given), after checking the run arguments."""
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
     if backend not in BACKENDS:
@@ -515,67 +544,81 @@ def run_sweep(
         raise SweepError("executor applies to the local backend only")
     if backend == "ray":
         _import_ray()
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"output {out} exists and is not a directory")
-    progress = progress or (lambda done, total, phase: None)
-    t0 = time.perf_counter()
+    return sweep
 
-    texts = {r.name: _config.dump_config(r.config) for r in sweep.runs}
-    rows = {
-        r.name: {"run": r.name, "status": "pending", "scene": r.config.scene.name or Path(r.config.scene.mesh).stem,
-                 "policy": r.config.policy.name, "seed": r.config.seed, "stage1_from": None, "error": None}
-        for r in sweep.runs
-    }
-    for r in sweep.runs:
-        m = _finished(out / r.name, texts[r.name])
-        if m is not None:
-            rows[r.name].update(status="skipped", **_metrics_fields(m), wall_s=(m.get("wall_s") or {}).get("run"))
 
-    def write_summary():
-        ordered = [rows[r.name] for r in sweep.runs]
-        doc = {"sweep": str(sweep.path) if sweep.path else None, "base": str(sweep.base),
-               "wall_s": time.perf_counter() - t0, "runs": ordered}
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / SUMMARY_JSON, dumps(doc, indent=1) + "\n")  # non-finite W2 as "inf" / "nan"
-        atomic_write_text(out / SUMMARY_CSV, _csv_text(ordered))
+class _Plan:
+    """What a sweep has to do: each run's config text and summary row, the finished runs, the stage-1 groups."""
 
-    # groups of one stage 1, in order of first appearance; each group's stage-1 source
-    groups: dict[str, list[SweepRun]] = {}
-    for r in sweep.runs:
-        groups.setdefault(stage1_key(r.config), []).append(r)
-    source: dict[str, str | None] = {}
-    for key, members in groups.items():
-        source[key] = next((m.name for m in members if _has_stage1(out / m.name, m.config, texts[m.name])), None)
+    def __init__(self, sweep: Sweep, out: Path):
+        self.sweep, self.out, self.t0 = sweep, out, time.perf_counter()
+        self.texts = {r.name: dump_experiment_config(r.config) for r in sweep.runs}
+        self.rows = {
+            r.name: {"run": r.name, "status": "pending", "scene": r.config.scene.name or Path(r.config.scene.mesh).stem,
+                     "policy": r.config.policy.name, "seed": r.config.seed, "stage1_from": None, "error": None}
+            for r in sweep.runs
+        }  # fmt: skip
+        for r in sweep.runs:
+            m = _finished(out / r.name, r.config, self.texts[r.name])
+            if m is not None:
+                self.rows[r.name].update(status="skipped", **_metrics_fields(m), wall_s=(m.wall_s or {}).get("run"))
+        # groups of one stage 1, in order of first appearance; each group's stage-1 source (a run that has it)
+        self.groups: dict[str, list[SweepRun]] = {}
+        for r in sweep.runs:
+            self.groups.setdefault(stage1_key(r.config), []).append(r)
+        self.source = {
+            key: next((m.name for m in members if self.has_stage1(m)), None) for key, members in self.groups.items()
+        }
 
-    pending = {key: [m for m in members if rows[m.name]["status"] == "pending"] for key, members in groups.items()}
-    total = len(sweep.runs)
-    done = sum(row["status"] == "skipped" for row in rows.values())
-    write_summary()
-    progress(done, total, f"{total} runs, {done} finished earlier, {len(groups)} stage-1 groups ({backend}, {jobs} at once)")
-    if done == total:
-        return [rows[r.name] for r in sweep.runs]
+    @property
+    def finished_earlier(self) -> int:
+        return sum(row["status"] == "skipped" for row in self.rows.values())
 
-    x64 = None
-    if "jax" in sys.modules:
-        x64 = bool(sys.modules["jax"].config.jax_enable_x64)
+    def has_stage1(self, run: SweepRun) -> bool:
+        return _has_stage1(self.out / run.name, run.config, self.texts[run.name])
+
+    def pending(self, members: Sequence[SweepRun]) -> list[SweepRun]:
+        return [m for m in members if self.rows[m.name]["status"] == "pending"]
+
+    def ordered_rows(self) -> list[dict]:
+        return [self.rows[r.name] for r in self.sweep.runs]
+
+    def write_summary(self) -> None:
+        """Rewrite ``sweep.json`` and ``sweep.csv`` atomically."""
+        ordered = self.ordered_rows()
+        doc = {"sweep": str(self.sweep.path) if self.sweep.path else None, "base": str(self.sweep.base),
+               "wall_s": time.perf_counter() - self.t0, "runs": ordered}  # fmt: skip
+        self.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.out / SUMMARY_JSON, dumps(doc, indent=1) + "\n")  # non-finite W2 as "inf" / "nan"
+        atomic_write_text(self.out / SUMMARY_CSV, _csv_text(ordered))
+
+
+def _schedule(plan: _Plan, be, jobs: int, force: bool, x64, progress) -> None:
+    """Run the plan's pending runs on the backend ``be``, at most ``jobs`` at once, a group's stage 1 first.
+
+    The first run of a group without a stage-1 source runs alone; once it has finished stage 1 the
+    group's other runs start from it, ahead of later groups' runs (so that a sweep stopped part
+    way holds whole groups). Interrupted, it stops the running runs (they resume on a rerun).
+    """
+    out, rows, texts = plan.out, plan.rows, plan.texts
+    total, done = len(plan.sweep.runs), plan.finished_earlier
 
     def task(run: SweepRun, stage1_from: str | None) -> dict:
         return {"name": run.name, "config": texts[run.name], "out": str(out / run.name),
-                "stage1_from": str(out / stage1_from) if stage1_from else None, "force": force, "x64": x64}
+                "stage1_from": str(out / stage1_from) if stage1_from else None, "force": force, "x64": x64}  # fmt: skip
 
     ready: list[tuple[SweepRun, str | None]] = []  # (run, stage-1 source run name)
     waiting: dict[str, list[SweepRun]] = {}  # a running leader's name -> its group's other runs
-    for key, members in pending.items():
+    for key, members in plan.groups.items():
+        members = plan.pending(members)
         if not members:
             continue
-        if source[key] is not None:
-            ready += [(m, source[key] if m.name != source[key] else None) for m in members]
+        if plan.source[key] is not None:
+            ready += [(m, plan.source[key] if m.name != plan.source[key] else None) for m in members]
         else:
             ready.append((members[0], None))
             waiting[members[0].name] = members[1:]
 
-    be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
     running: dict[object, SweepRun] = {}
     try:
         while ready or running:
@@ -593,14 +636,14 @@ def run_sweep(
                 done += 1
                 if run.name in waiting:
                     followers = waiting.pop(run.name)
-                    src = run.name if _has_stage1(out / run.name, run.config, texts[run.name]) else None
+                    src = run.name if plan.has_stage1(run) else None
                     # a finished group's runs go first: a sweep stopped part way holds whole groups
                     if src is None and followers:  # no stage 1 to share: the next runs it for the rest
                         ready.insert(0, (followers[0], None))
                         waiting[followers[0].name] = followers[1:]
                     else:
                         ready[:0] = [(f, src) for f in followers]
-                write_summary()
+                plan.write_summary()
                 what = res["status"] if res["status"] != "failed" else f"failed ({res.get('error')})"
                 w2 = f", W2 mean {res['w2_mean']:.4f}" if isinstance(res.get("w2_mean"), float) else ""
                 progress(done, total, f"{run.name}: {what}{w2} ({res.get('wall_s') or 0:.0f} s)")
@@ -609,8 +652,6 @@ def run_sweep(
         if isinstance(e, KeyboardInterrupt):  # the summary says where the sweep stopped
             for run in running.values():
                 rows[run.name].update(status="interrupted")
-            write_summary()
+            plan.write_summary()
         raise
     be.close()
-    write_summary()
-    return [rows[r.name] for r in sweep.runs]

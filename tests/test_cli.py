@@ -132,7 +132,8 @@ def test_progress_bar_on_a_terminal():
         bar(2, 4, "score")
         bar.close()
     assert "fit: iteration 3/60" in tty.getvalue() and "iteration" not in pipe.getvalue()
-    assert tty.getvalue().count("\r") == 3 and "[############------------] step 2/4 score" in tty.getvalue()
+    last = tty.getvalue().split("\r")[-1]  # tqdm redraws its one line in place: the latest state
+    assert last.startswith("x:  50%") and "2/4" in last and "score" in last and tty.getvalue().endswith("\n")
     assert pipe.getvalue().splitlines()[0].startswith("x: step 1/4: fit") and "\r" not in pipe.getvalue()
 
 
@@ -146,7 +147,7 @@ def test_progress_bar_on_a_terminal():
         (["run", "{quick}", "--set", "policy.name=fisher"], "unknown policy 'fisher'"),
         (["run", "{quick}", "--set", "nokey"], "expected key=value"),
         (["run", "{quick}", "--set", "protocol.stage2_aim=sideways"], "stage2_aim must be one of"),
-        (["run", "{quick}", "--set", "policy.oracle_subset=-2"], "oracle_subset"),
+        (["run", "{quick}", "--set", "policy.oracle.subset=-2"], "policy.oracle: subset"),
         (["run", "{quick}", "--out", "{file}"], "not a directory"),
         (["run", "{quick}", "--out", "{tmp}/o", "--stage1-from", "{tmp}/nothing"], "not a run directory"),
         (["risk", "{tmp}/missing.ply", "--path", "{tmp}/nopath.csv"], "path file not found"),
@@ -304,3 +305,54 @@ def test_risk_on_a_reference_layout_ply(tmp_path, capsys):
         assert float(row[6]) == pytest.approx(r, abs=2e-4)
         assert int(row[7]) == int(((dist <= r) & obst).sum())
     assert f"{int(obst.sum())} obstacles" in lines[0]
+
+
+USER_POLICY = '''
+"""A policy of a user's own: the candidate whose camera lies farthest from the world origin, weighted."""
+import dataclasses
+
+import jax.numpy as jnp
+
+from raem_jax.policies import Policy, register_policy
+
+
+@dataclasses.dataclass(frozen=True)
+class Farthest(Policy):
+    name = "farthest_test"
+    weight: float = 1.0
+
+    def score(self, gaussians, cameras, state, key, mask, config):
+        rot, t = cameras.w2c[:, :3, :3], cameras.w2c[:, :3, 3]
+        centres = -jnp.einsum("cji,cj->ci", rot, t)  # -R^T t
+        return self.weight * jnp.linalg.norm(centres, axis=-1)
+
+
+register_policy(Farthest())
+'''
+
+
+def test_a_users_policy_runs_through_run_sweep_and_report(tmp_path):
+    """A policy registered in the user's own module, named in ``policy.modules``: nothing else edited."""
+    (tmp_path / "my_policies.py").write_text(USER_POLICY)
+    (tmp_path / "sweep.toml").write_text(
+        f'base = "{QUICK}"\n[set]\n"policy.modules" = ["my_policies"]\n"policy.name" = "farthest_test"\n'
+        '"protocol.stage1_views" = 1\n"protocol.stage2_views" = 0\n"protocol.stage1_candidates" = 4\n'
+        '[grid]\n"policy.farthest_test.weight" = [2.0]\n'
+    )
+    user = ["--set", 'policy.modules=["my_policies"]', "--set", 'policy.name="farthest_test"', "--set", "policy.farthest_test.weight=3.0"]
+    script = (
+        "import sys; from raem_jax import cli\n"
+        f"sys.exit(cli.main({['run', str(QUICK), '--out', 'run', *TINY, *user]!r}) "
+        "or cli.main(['sweep', 'sweep.toml', '--out', 'sw']) or cli.main(['report', 'sw', 'run', '--out', 'rep']))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for run, weight in ((tmp_path / "run", 3.0), (tmp_path / "sw" / "weight=2.0", 2.0)):
+        assert '[policy.farthest_test]' in (run / "config.toml").read_text() and f"weight = {weight}" in (run / "config.toml").read_text()
+        step = [json.loads(line) for line in (run / "steps.jsonl").read_text().splitlines()][1]
+        w2c = np.asarray(step["candidates"]["w2c"])
+        want = weight * np.linalg.norm(np.einsum("cji,cj->ci", w2c[:, :3, :3], w2c[:, :3, 3]), axis=-1)
+        np.testing.assert_allclose(step["scores"], want, rtol=1e-5)
+        assert step["policy"] == "farthest_test" and step["choice"] == int(np.argmax(want))
+    assert "farthest_test weight=2" in (tmp_path / "rep" / "report.md").read_text()

@@ -37,7 +37,7 @@ class Outer:
 
 
 def test_defaults_and_round_trip(tmp_path):
-    cfg = Outer(seed=3, risk=PolicyConfig(eps=0.05, beta1=2.0, floor_height=0.5), inner=Inner(radii=(1.0, 0.5, 0.1)), tag="x")
+    cfg = Outer(seed=3, risk=PolicyConfig(eps=0.05, lam=2.0, floor_height=0.5), inner=Inner(radii=(1.0, 0.5, 0.1)), tag="x")
     path = tmp_path / "run.toml"
     path.write_text(dump_config(cfg))
     assert load_config(Outer, path) == cfg
@@ -46,8 +46,8 @@ def test_defaults_and_round_trip(tmp_path):
 
 
 def test_section_and_mapping():
-    text = "[risk]\neps = 0.2\nbeta1 = 1\n"
-    assert load_config(PolicyConfig, text, section="risk") == PolicyConfig(eps=0.2, beta1=1.0)
+    text = "[risk]\neps = 0.2\nlam = 1\n"
+    assert load_config(PolicyConfig, text, section="risk") == PolicyConfig(eps=0.2, lam=1.0)
     assert load_config(CameraConfig, {"width": 64, "height": 48}).height == 48
 
 

@@ -96,7 +96,7 @@ def test_config_error_prefix_is_not_doubled():
 
 
 @pytest.mark.own_checks  # a str or None where the field says float: PolicyConfig's own error, not beartype's
-@pytest.mark.parametrize("kwargs", [{"eps": "x"}, {"beta1": "1"}, {"lam": None}, {"chunk": 0}, {"eps": float("nan")}])
+@pytest.mark.parametrize("kwargs", [{"eps": "x"}, {"scale": "1"}, {"lam": None}, {"chunk": 0}, {"eps": float("nan")}])
 def test_policy_config_built_directly(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))) as e:
         PolicyConfig(**kwargs)

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from raem_jax import load_ply, metrics, read_frames, risk
-from raem_jax.config import ConfigError, dump_config
+from raem_jax.config import ConfigError
 from raem_jax.experiment import (
     ExperimentConfig,
     RunDirError,
+    dump_experiment_config,
     evaluation,
     load_experiment_config,
     protocol,
@@ -26,7 +27,8 @@ from raem_jax.scenes import procedural
 
 pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
 
-CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "experiments" / "configs"
 QUICK = CONFIGS / "quick.toml"
 #: A one-selection protocol at the quick config's resolution (shares its compiled functions).
 TINY = ["protocol.stage1_views=1", "protocol.stage2_views=0", "protocol.stage1_candidates=4"]
@@ -113,7 +115,7 @@ def test_quick_run_outputs(quick_run):
     assert m["mask_empty_steps"] == [] and m["views"] == prot.num_steps
     assert all(math.isfinite(x) for x in m["w2_per_waypoint"]) and math.isfinite(m["w2_joint"])
     assert 0 < m["coverage"] <= 1 and m["num_gaussians"] > 0
-    assert res.metrics == m
+    assert res.metrics.to_dict() == m and [s.to_dict() for s in res.steps] == steps
 
 
 def test_quick_run_metrics_recomputed_from_map_and_scene(quick_run):
@@ -147,7 +149,8 @@ def test_quick_run_mask_size_is_the_ball_count(quick_run):
     scene = procedural("default")
     obst = np.asarray(risk.obstacle_mask(g, scene.floor_height))
     alpha, _ = risk.path_risk(scene.path, g.means, g.sigmas, 0.1, obstacle_mask=obst)
-    r = config.policy.beta1 * np.exp(-config.policy.beta2 * np.asarray(alpha, float))
+    raem = config.policy.policy("raem_fisherrf")
+    r = raem.beta1 * np.exp(-raem.beta2 * np.asarray(alpha, float))
     d = np.linalg.norm(np.asarray(g.means, float)[None] - scene.path[:, None], axis=-1)
     brute = int((np.any(d <= r[:, None], axis=0) & obst).sum())
     assert first["mask_size"] == brute > 0
@@ -193,7 +196,7 @@ def test_stage2_from_a_saved_stage1_equals_a_full_run(small_run, tmp_path):
     full_steps, full_m = _read(full_out)
     assert _strip(steps) == _strip(full_steps) and _strip(m) == _strip(full_m)
     assert all("reused_from" in s for s in steps[: config.protocol.stage1_views + 1])
-    assert res.metrics["policy"] == "raem_fisherrf"
+    assert res.metrics.policy == "raem_fisherrf"
     # a source of another stage 1 is refused
     other = load_experiment_config(QUICK, [*SMALL, "seed=1"])
     with pytest.raises(RunDirError, match="stage 1 differs"):
@@ -210,12 +213,12 @@ def test_changed_config_refused_unless_force(tmp_path, monkeypatch):
     calls = []
     real = protocol.build_scene
     monkeypatch.setattr(protocol, "build_scene", lambda c: calls.append(1) or real(c))
-    with pytest.raises(RunDirError, match="different config.*--force"):
+    with pytest.raises(RunDirError, match="different config.*force=True"):
         run_experiment(other, out)
     assert calls == [], "the output folder is checked before any work"
-    assert (out / "config.toml").read_text() == dump_config(cfg)
+    assert (out / "config.toml").read_text() == dump_experiment_config(cfg)
     run_experiment(other, out, force=True)
-    assert (out / "config.toml").read_text() == dump_config(other)
+    assert (out / "config.toml").read_text() == dump_experiment_config(other)
     assert _read(out)[1]["seed"] == 3
     # a non-empty folder that holds no run is never touched
     (tmp_path / "mine").mkdir()
@@ -229,9 +232,10 @@ def test_determinism(tmp_path):
     cfg = load_experiment_config(QUICK, TINY)
     a = run_experiment(cfg, tmp_path / "a")
     b = run_experiment(cfg, tmp_path / "b")
-    assert _strip(list(a.steps)) == _strip(list(b.steps)) and _strip(a.metrics) == _strip(b.metrics)
+    same = [_strip(s.to_dict()) for s in a.steps] == [_strip(s.to_dict()) for s in b.steps]
+    assert same and _strip(a.metrics.to_dict()) == _strip(b.metrics.to_dict())
     c = run_experiment(dataclasses.replace(cfg, seed=1), tmp_path / "c")
-    assert c.steps[1]["candidates"]["w2c"] != a.steps[1]["candidates"]["w2c"]
+    assert c.steps[1].selection.candidates["w2c"] != a.steps[1].selection.candidates["w2c"]
 
 
 def test_atomic_writes_leave_no_temporary_files(quick_run):
@@ -247,15 +251,15 @@ def test_shipped_configs_load():
     assert (p.stage1_views, p.stage2_views, p.stage1_candidates, p.stage2_candidates) == (5, 5, 250, 250)
     assert (p.stage1_radius, p.stage2_radius, p.clearance, p.heights) == (2.0, 2.0, 0.2, (0.5, 2.0))
     assert paper.mapping.iterations == 60 and paper.policy.name == "raem_fisherrf"
-    assert (paper.policy.eps, paper.policy.beta1, paper.policy.beta2, paper.evaluation.sigma_hat) == (0.1, 0.2, 1.0, 1e-3)
+    assert (paper.policy.eps, paper.policy.policy().beta1, paper.policy.policy().beta2, paper.evaluation.sigma_hat) == (0.1, 0.2, 1.0, 1e-3)
     assert paper == dataclasses.replace(ExperimentConfig(), mapping=paper.mapping)  # the defaults are the paper's
     cpu = load_experiment_config(CONFIGS / "cpu.toml")
-    assert cpu.capture.width == 64 and cpu.mapping.iterations == 60 and cpu.policy.beta1 == 0.2
+    assert cpu.capture.width == 64 and cpu.mapping.iterations == 60 and cpu.policy.policy().beta1 == 0.2
     quick = load_experiment_config(QUICK)
-    assert quick.policy.beta1 != 0.2  # the demo's departure from the paper, stated in quick.toml
+    assert quick.policy.policy().beta1 != 0.2  # the demo's departure from the paper, stated in quick.toml
     assert "beta1" in QUICK.read_text().split("[scene]")[0]
     for cfg in (paper, cpu, quick):
-        assert load_experiment_config(tomllib.loads(dump_config(cfg))) == cfg
+        assert load_experiment_config(tomllib.loads(dump_experiment_config(cfg))) == cfg
 
 
 @pytest.mark.parametrize(
@@ -280,7 +284,11 @@ def test_shipped_configs_load():
         ({"protocol": {"stage2_aim": "sideways"}}, "stage2_aim must be one of 'random', 'anchor'"),
         ({"protocol": {"stage1_aim": "path"}}, "stage1_aim must be one of"),
         ({"protocol": {"pitch_deg": [10.0, -30.0]}}, "pitch_deg must satisfy"),
-        ({"policy": {"oracle_subset": 0}}, "oracle_subset"),
+        ({"policy": {"oracle": {"subset": 0}}}, "policy.oracle: subset"),
+        ({"policy": {"beta1": 0.5}}, "policy.raem_fisherrf.beta1"),
+        ({"policy": {"raem_fisherrf": {"beta3": 0.5}}}, "policy.raem_fisherrf: unknown key 'beta3'"),
+        ({"policy": {"nope": {"x": 1}}}, "unknown policy 'nope'"),
+        ({"policy": {"modules": ["no_such_module_here"]}}, "cannot import 'no_such_module_here'"),
     ],
 )
 def test_config_errors_name_the_problem(table, match):
@@ -352,7 +360,7 @@ def test_oracle_keeps_the_fit_of_its_lowest_w2(tmp_path):
     from raem_jax.mapping import Mapper
 
     out = tmp_path / "oracle"
-    config = load_experiment_config(QUICK, [*SMALL, "policy.name=oracle", "policy.oracle_subset=2"])
+    config = load_experiment_config(QUICK, [*SMALL, "policy.name=oracle", "policy.oracle.subset=2"])
     run_experiment(config, out)
     steps, m = _read(out)
     s = steps[-1]
@@ -369,7 +377,7 @@ def test_oracle_keeps_the_fit_of_its_lowest_w2(tmp_path):
             mapper = Mapper.restore(rundir.state_path(out, None))
             rgb, depth = gt.render(cam)
             mapper.add_frame(Frame(rgb, depth, cam))
-            assert ev(mapper.gaussians, mapper.frames)["w2_mean"] == tried[i]
+            assert ev(mapper.gaussians, mapper.frames).w2_mean == tried[i]
 
 
 # ------------------------------------------------------------------------------------ unreadable run directories
@@ -380,8 +388,10 @@ class _SceneBuilt(Exception):
 def _run_dir_by_hand(out: Path, config: ExperimentConfig, *, state: bytes | None) -> None:
     """A run directory whose step 0 is logged, with ``state`` as its saved mapper (None: absent)."""
     (out / "state").mkdir(parents=True)
-    (out / "config.toml").write_text(dump_config(config))
-    (out / "steps.jsonl").write_text(json.dumps({"step": 0, "stage": 0}) + "\n")
+    (out / "config.toml").write_text(dump_experiment_config(config))
+    step0 = {"step": 0, "stage": 0, "policy": None, "chosen_poses": [], "mapping": [], "alpha": [0.5], "closest": [0],
+             "mu": [0.5], "sigma": [0.01], "w2": [0.1], "w2_mean": 0.1, "w2_joint": 0.1, "num_gaussians": 1, "wall_s": {}}
+    (out / "steps.jsonl").write_text(json.dumps(step0) + "\n")
     if state is not None:
         (out / "state" / "step_000.mapper").write_bytes(state)
 
@@ -431,3 +441,24 @@ def test_a_corrupt_config_toml_is_named_as_unreadable(tmp_path, monkeypatch):
     (out / "config.toml").write_text("seed = [unclosed\n")
     with pytest.raises(RunDirError, match="cannot be read"):
         run_experiment(config, out)
+
+
+def test_records_of_the_earlier_config_form_read_as_the_tables_they_meant(tmp_path):
+    from raem_jax.experiment.config import load_run_config, upgrade_record
+
+    legacy = ROOT / "results" / "table2" / "seed=0,scene=corridor,policy=uniform_radius,radius=0.1" / "config.toml"
+    assert "radius = 0.1" in legacy.read_text().split("[policy]")[1]  # flat, in [policy]
+    c = load_run_config(legacy)
+    assert c.policy.name == "uniform_radius" and c.policy.policy().radius == 0.1 and c.scene.name == "corridor"
+    oracle = load_run_config({"policy": {"name": "oracle", "beta1": 0.5, "oracle_subset": 3}})
+    assert oracle.policy.policy().subset == 3 and oracle.policy.policy("raem_fisherrf").beta1 == 0.5
+    assert "[policy.raem_fisherrf]\nbeta1 = 0.5" in dump_experiment_config(oracle)  # the oracle's pick: part of its run
+    with pytest.raises(ConfigError, match="policy.raem_fisherrf.beta1"):
+        load_experiment_config({"policy": {"name": "oracle", "beta1": 0.5}})  # a user's config: today's form only
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.toml").write_text(legacy.read_text())
+    assert not upgrade_record(run, dataclasses.replace(c, seed=9))  # another config: left as it is
+    assert (run / "config.toml").read_text() == legacy.read_text()
+    assert upgrade_record(run, c) and (run / "config.toml").read_text() == dump_experiment_config(c)
+    assert not upgrade_record(run, c)  # already in today's form

@@ -8,7 +8,7 @@ from scipy.stats import norm
 
 from helpers import dense_entropy
 from raem_jax import Gaussians, fisher, policies
-from raem_jax.policies import POLICIES, PolicyConfig, Selection, TrainState
+from raem_jax.policies import ExpectedDistance, Oracle, PolicyConfig, RaEMFisherRF, RaEMRayEntropy, Selection, TrainState, UniformRadius
 from test_fisher import _scene, _shifted
 
 CONFIG = PolicyConfig(chunk=2)
@@ -51,21 +51,24 @@ def _by_hand_mask(g, path, radius_fn, floor=None, margin=0.05):
 
 def test_masks_by_hand(setup):
     g, _, _, path = setup
-    cfg = PolicyConfig(eps=0.1, beta1=0.2, beta2=1.0, radius=0.9)
+    cfg = PolicyConfig(eps=0.1)
     kap = norm.pdf(norm.ppf(0.1)) / 0.1
     avar = lambda d, s: np.min(d - kap * s[None], 1)  # noqa: E731
     raem = _by_hand_mask(g, path, lambda d, s: 0.2 * np.exp(-avar(d, s)))
     ed = _by_hand_mask(g, path, lambda d, s: 0.2 * np.exp(-np.min(d, 1)))
     uni = _by_hand_mask(g, path, lambda d, s: np.full(d.shape[0], 0.9))
-    np.testing.assert_array_equal(policies.policy_mask("raem_fisherrf", g, path, cfg), raem)
-    np.testing.assert_array_equal(policies.policy_mask("raem_ray_entropy", g, path, cfg), raem)
-    np.testing.assert_array_equal(policies.policy_mask("expected_distance", g, path, cfg), ed)
-    np.testing.assert_array_equal(policies.policy_mask("uniform_radius", g, path, cfg), uni)
+    np.testing.assert_array_equal(policies.policy_mask("raem_fisherrf", g, path, cfg), raem)  # the defaults: the paper's
+    np.testing.assert_array_equal(policies.policy_mask(RaEMRayEntropy(beta1=0.2, beta2=1.0), g, path, cfg), raem)
+    np.testing.assert_array_equal(policies.policy_mask(ExpectedDistance(beta1=0.2), g, path, cfg), ed)
+    np.testing.assert_array_equal(policies.policy_mask(UniformRadius(radius=0.9), g, path, cfg), uni)
+    wide = _by_hand_mask(g, path, lambda d, s: 0.6 * np.exp(-0.5 * avar(d, s)))  # a policy's own parameters
+    np.testing.assert_array_equal(policies.policy_mask(RaEMFisherRF(beta1=0.6, beta2=0.5), g, path, cfg), wide)
+    assert wide.sum() > raem.sum()
     assert 0 < raem.sum() < uni.sum() < 30 and ed.sum() <= raem.sum()
     floor = float(np.median(np.asarray(g.means)[:30, 2]))
-    cfg_floor = PolicyConfig(radius=0.9, floor_height=floor)
+    cfg_floor = PolicyConfig(floor_height=floor)
     uni_floor = _by_hand_mask(g, path, lambda d, s: np.full(d.shape[0], 0.9), floor=floor)
-    np.testing.assert_array_equal(policies.policy_mask("uniform_radius", g, path, cfg_floor), uni_floor)
+    np.testing.assert_array_equal(policies.policy_mask(UniformRadius(radius=0.9), g, path, cfg_floor), uni_floor)
     assert uni_floor.sum() < uni.sum()
     for name in ("fisherrf", "ray_entropy", "random"):
         assert policies.policy_mask(name, g, path, cfg) is None
@@ -76,7 +79,7 @@ def test_each_policy_by_name(setup):
     key = jax.random.PRNGKey(0)
     unmasked_eig = fisher.eig_scores(g, cands, state.h_train, chunk=2)
     truth = policies.GroundTruth(path, lambda idx: np.asarray([0.1 * (i + 1) for i in idx]))
-    for name in POLICIES:
+    for name in policies.policy_names():
         sel = policies.select(name, g, path, cands, state._replace(ground_truth=truth), key, config=CONFIG)
         assert isinstance(sel, Selection)
         index, scores, mask_size, fallback, seen = sel
@@ -179,8 +182,7 @@ def test_oracle_keeps_the_lowest_true_w2_of_its_subset(setup):
     st = state._replace(ground_truth=policies.GroundTruth(path, true_w2))
     for subset in (1, 2, 3, 10):
         asked.clear()
-        cfg = PolicyConfig(chunk=2, oracle_subset=subset)
-        sel = policies.select("oracle", g, path, cands, st, jax.random.PRNGKey(subset), config=cfg)
+        sel = policies.select(Oracle(subset=subset), g, path, cands, st, jax.random.PRNGKey(subset), config=CONFIG)
         (tried,) = asked  # one call per step, each candidate at most once
         assert own <= set(tried) and len(set(tried)) == len(tried) == max(len(own), min(subset, 3))
         best = min(tried, key=lambda i: w2[i])
@@ -189,5 +191,5 @@ def test_oracle_keeps_the_lowest_true_w2_of_its_subset(setup):
     assert policies.get_policy("oracle").diagnostic and not policies.get_policy("fisherrf").diagnostic
     with pytest.raises(ValueError, match="ground truth"):
         policies.select("oracle", g, path, cands, state, jax.random.PRNGKey(0), config=CONFIG)
-    with pytest.raises(ValueError, match="oracle_subset"):
-        PolicyConfig(oracle_subset=0)
+    with pytest.raises(ValueError, match="Oracle: subset"):
+        Oracle(subset=0)

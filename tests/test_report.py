@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +43,8 @@ def _run(root: Path, scene, policy, seed, w2_mean, *, beta1=0.2, radius=1.0, emp
     m = {
         "scene": scene, "policy": policy, "seed": seed, "steps": 3, "views": 3,
         "w2_mean": w2_mean, "w2_joint": "inf" if w2_mean == "inf" else 2 * w2_mean,
-        "alpha": [0.5, 0.4, 0.3], "d_hat": [0.6, 0.45, 0.2],
+        "alpha": [0.5, 0.4, 0.3], "d_hat": [0.6, 0.45, 0.2], "w2_per_waypoint": [w2_mean] * 3, "closest": [0, 1, 2],
+        "mu": [0.5, 0.4, 0.3], "sigma": [0.01] * 3, "sigma_hat": 1e-3, "eps": 0.1, "num_gaussians": 100,
         "w2_mean_per_step": [0.9, 0.5, w2_mean],
         "mask_sizes_stage2": [5, 0], "mask_empty_steps": list(empty),
     }
@@ -265,3 +267,19 @@ def test_table2_markdown_without_usable_runs_is_well_formed(tmp_path):
     lines = (root / "report" / "table2.md").read_text().strip().splitlines()
     assert len(lines) > 2
     assert {_cells(line) for line in lines} == {6}, lines
+
+
+@pytest.mark.parametrize("policy, table, column", [
+    ("raem_fisherrf", "[policy.raem_fisherrf]\nbeta1 = 1.0\nbeta2 = 0.5\n", "raem_fisherrf b1=1,b2=0.5"),
+    ("uniform_radius", "[policy.uniform_radius]\nradius = 3.0\n", "uniform_radius r=3"),
+    ("expected_distance", "", "expected_distance"),
+    ("raem_ray_entropy", "", "raem_ray_entropy b1=0.2"),
+    ("oracle", "[policy.oracle]\nsubset = 4\n", "oracle"),
+    ("not_registered_here", "[policy.not_registered_here]\nk = 1\n", "not_registered_here"),
+])  # fmt: skip
+def test_columns_of_todays_config_form(tmp_path, policy, table, column):
+    """A run's column is its configured policy's, from the ``[policy.<name>]`` table of its config."""
+    from raem_jax.report import column_of
+
+    doc = tomllib.loads(f'seed = 0\n[scene]\nname = "alpha"\n[policy]\nname = "{policy}"\n{table}')
+    assert column_of(doc) == column

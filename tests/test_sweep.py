@@ -45,12 +45,19 @@ iterations = 2
 window = 1
 [policy]
 name = "raem_fisherrf"
+[policy.raem_fisherrf]
 beta1 = 0.5
 [evaluation]
 plots = false
 """
 
 TWO_RUNS = 'base = "micro.toml"\n[grid]\n"policy.name" = ["fisherrf", "raem_fisherrf"]\n'
+
+
+#: A finished run's metrics.json as a stand-in run writes it (every key the reader needs).
+_FAKE_METRICS = {"scene": "default", "policy": "fisherrf", "seed": 0, "steps": 2, "views": 2, "w2_mean": 0.5, "w2_joint": 1.0,
+                 "w2_per_waypoint": [0.5], "alpha": [0.4], "closest": [0], "mu": [0.4], "sigma": [0.01], "d_hat": [0.4],
+                 "sigma_hat": 1e-3, "eps": 0.1, "num_gaussians": 10, "mask_empty_steps": []}  # fmt: skip
 
 
 def _write(folder: Path, sweep_text: str, name: str = "sweep.toml") -> Path:
@@ -87,12 +94,12 @@ base = "micro.toml"
 "scene.name" = ["default", "office"]
 seed = [0, 1]
 [zip]
-"policy.beta1" = [0.5, 1.0]
-"policy.beta2" = [1.0, 0.5]
+"policy.raem_fisherrf.beta1" = [0.5, 1.0]
+"policy.raem_fisherrf.beta2" = [1.0, 0.5]
 [[variants]]
 "policy.name" = "raem_fisherrf"
 [[variants]]
-policy = { name = "uniform_radius", radius = 0.5 }
+policy = { name = "uniform_radius", uniform_radius = { radius = 0.5 } }
 """)
     sweep = load_sweep(path)
     assert sweep.base == (tmp_path / "sw" / "micro.toml").resolve()
@@ -100,13 +107,14 @@ policy = { name = "uniform_radius", radius = 0.5 }
     first, last = sweep.runs[0], sweep.runs[-1]
     assert first.name == "scene=default,seed=0,beta1=0.5,beta2=1.0,policy=raem_fisherrf"
     assert last.name == "scene=office,seed=1,beta1=1.0,beta2=0.5,policy=uniform_radius,radius=0.5"
-    assert last.overrides == ('protocol.stage2_candidates=5', 'scene.name="office"', "seed=1", "policy.beta1=1.0",
-                              "policy.beta2=0.5", 'policy.name="uniform_radius"', "policy.radius=0.5")
+    assert last.overrides == ('protocol.stage2_candidates=5', 'scene.name="office"', "seed=1", "policy.raem_fisherrf.beta1=1.0",
+                              "policy.raem_fisherrf.beta2=0.5", 'policy.name="uniform_radius"', "policy.uniform_radius.radius=0.5")
     c = last.config
-    assert (c.scene.name, c.seed, c.policy.beta1, c.policy.beta2, c.policy.name, c.policy.radius) == ("office", 1, 1.0, 0.5, "uniform_radius", 0.5)
+    raem = c.policy.policy("raem_fisherrf")
+    assert (c.scene.name, c.seed, raem.beta1, raem.beta2, c.policy.name, c.policy.policy().radius) == ("office", 1, 1.0, 0.5, "uniform_radius", 0.5)
     assert all(r.config.protocol.stage2_candidates == 5 and r.config.capture.width == 48 for r in sweep.runs)
     # the zip advances its lists together: never beta1 = 0.5 with beta2 = 0.5
-    assert {(r.config.policy.beta1, r.config.policy.beta2) for r in sweep.runs} == {(0.5, 1.0), (1.0, 0.5)}
+    assert {(r.config.policy.policy("raem_fisherrf").beta1, r.config.policy.policy("raem_fisherrf").beta2) for r in sweep.runs} == {(0.5, 1.0), (1.0, 0.5)}
     assert len({r.name for r in sweep.runs}) == len(sweep.runs)
     # runs of one scene and seed share stage 1 (beta and radius do not matter to FisherRF's stage 1)
     assert len({stage1_key(r.config) for r in sweep.runs}) == 4
@@ -120,8 +128,8 @@ def test_shipped_sweeps_expand():
     assert len(t1.runs) == 5 * 5 * 3 and t1.runs[0].config.capture.width == 64
     assert {r.config.scene.name for r in t1.runs} == {"default", "office", "corridor", "living_room", "kitchen"}
     t2 = load_sweep(ROOT / "experiments" / "sweeps" / "table2.toml")
-    columns = {(r.config.policy.name, r.config.policy.radius if r.config.policy.name == "uniform_radius" else None,
-                r.config.policy.beta1 if r.config.policy.name == "raem_fisherrf" else None) for r in t2.runs}
+    columns = {(r.config.policy.name, r.config.policy.policy().radius if r.config.policy.name == "uniform_radius" else None,
+                r.config.policy.policy().beta1 if r.config.policy.name == "raem_fisherrf" else None) for r in t2.runs}
     assert columns == {("uniform_radius", x, None) for x in (3.0, 2.0, 1.0, 0.5, 0.1)} | {
         ("raem_fisherrf", None, b) for b in (0.2, 0.5, 1.0, 2.0, 3.0)} | {("expected_distance", None, None)}
     assert len(t2.runs) == 11 * 3 * 3 and len({stage1_key(r.config) for r in t2.runs}) == 9
@@ -135,10 +143,10 @@ def test_shipped_sweeps_expand():
         ('base = "micro.toml"\n[grid]\nsed = [1, 2]\n', "unknown key 'sed'"),
         ('base = "micro.toml"\n[grid]\nseed = [0, -1]\n', "run seed=-1: .*seed must be >= 0"),
         ('base = "micro.toml"\n[grid]\nseed = 1\n', "grid.seed: expected a non-empty list"),
-        ('base = "micro.toml"\n[zip]\nseed = [0, 1]\n"policy.beta1" = [0.5]\n', "equal lengths"),
+        ('base = "micro.toml"\n[zip]\nseed = [0, 1]\n"policy.raem_fisherrf.beta1" = [0.5]\n', "equal lengths"),
         ('base = "micro.toml"\n[grid]\nseed = [0]\n[zip]\nseed = [1]\n', "'seed' is set in both grid and zip"),
         ('base = "micro.toml"\n[grid]\n"scene.name" = ["ofice"]\n', "unknown procedural scene 'ofice'"),
-        ('base = "micro.toml"\n[grid]\n"policy.radius" = [1, 1.0]\n', "same config"),
+        ('base = "micro.toml"\n[grid]\n"policy.uniform_radius.radius" = [1, 1.0]\n', "same config"),
         ('base = "missing.toml"\n', "base config not found"),
         ('[grid]\nseed = [1]\n', "base must name"),
     ],
@@ -339,7 +347,7 @@ def test_schedule_is_a_dag_of_stage1_groups(tmp_path, monkeypatch):
             (d / "config.toml").write_text(task["config"])
             (d / "state" / "stage1.mapper").write_text("")
             (d / "steps.jsonl").write_text('{"step": 0}\n{"step": 1}\n')
-            (d / "metrics.json").write_text(json.dumps({"w2_mean": 0.5, "w2_joint": 1.0, "mask_empty_steps": []}))
+            (d / "metrics.json").write_text(json.dumps(_FAKE_METRICS))
         with lock:
             running[0] -= 1
             log.append(("end", task["name"], None))
@@ -385,7 +393,7 @@ def test_a_finished_groups_runs_go_before_later_groups(tmp_path, monkeypatch):
         (d / "config.toml").write_text(task["config"])
         (d / "state" / "stage1.mapper").write_text("")
         (d / "steps.jsonl").write_text('{"step": 0}\n{"step": 1}\n')
-        (d / "metrics.json").write_text(json.dumps({"w2_mean": 0.5, "w2_joint": 1.0, "mask_empty_steps": []}))
+        (d / "metrics.json").write_text(json.dumps(_FAKE_METRICS))
         return {"status": "ok", "w2_mean": 0.5, "wall_s": 0.0}
 
     monkeypatch.setattr(sweep_mod, "_execute", fake)

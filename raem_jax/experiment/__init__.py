@@ -16,7 +16,9 @@ from .config import (
     PolicySection,
     ProtocolConfig,
     SceneConfig,
+    dump_experiment_config,
     load_experiment_config,
+    load_run_config,
     stage1_policy,
 )
 from .protocol import Results, run_experiment, stage1_key
@@ -31,7 +33,9 @@ __all__ = [
     "Results",
     "RunDirError",
     "SceneConfig",
+    "dump_experiment_config",
     "load_experiment_config",
+    "load_run_config",
     "run_experiment",
     "stage1_key",
     "stage1_policy",

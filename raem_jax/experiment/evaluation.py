@@ -12,6 +12,7 @@ import numpy as np
 
 from ..gaussians import Gaussians
 from .config import ExperimentConfig
+from .records import Evaluation
 
 __all__ = ["Evaluator", "FLOOR_SPLAT_GAP", "FLOOR_SPLAT_HEIGHT", "surface_coverage"]
 
@@ -43,13 +44,13 @@ def _coverage_samples(scene, path: np.ndarray, radius: float, count: int = 20000
 def surface_coverage(samples: np.ndarray, frames) -> np.ndarray:
     """Which surface samples (M, 3) at least one of ``frames`` sees (projected inside, depth-consistent).
 
-    Arguments:
-        samples: world points on the obstacle surface.
-        frames: captured :class:`raem_jax.frames.Frame` views.
+    **Arguments:**
 
-    Returns:
-        bool (M,). A sample is seen by a view when it projects into the image in front of the
-        camera and its z-depth is within 2 cm + 2 % of the view's depth at that pixel.
+    - ``samples``: world points on the obstacle surface.
+    - ``frames``: captured :class:`raem_jax.frames.Frame` views.
+
+    **Returns:** bool (M,). A sample is seen by a view when it projects into the image in front of the
+    camera and its z-depth is within 2 cm + 2 % of the view's depth at that pixel.
     """
     seen = np.zeros(len(samples), bool)
     hom = np.column_stack([samples, np.ones(len(samples))])
@@ -70,10 +71,11 @@ def surface_coverage(samples: np.ndarray, frames) -> np.ndarray:
 class Evaluator:
     """The evaluation of a map against the scene's ground truth (SPEC 9), set up once per run.
 
-    Arguments:
-        config: the experiment (``evaluation.sigma_hat``, ``protocol.coverage_radius``, ``policy.floor_rule``).
-        scene: the ground-truth scene.
-        pc: the run's :class:`raem_jax.policies.PolicyConfig` (eps, floor and obstacle rules).
+    **Arguments:**
+
+    - ``config``: the experiment (``evaluation.sigma_hat``, ``protocol.coverage_radius``, ``policy.floor_rule``).
+    - ``scene``: the ground-truth scene.
+    - ``pc``: the run's :class:`raem_jax.policies.PolicyConfig` (eps, floor and obstacle rules).
 
     Called on a map and the captured frames, it returns the step record's evaluation fields.
     """
@@ -110,7 +112,7 @@ class Evaluator:
 
         return obstacle_mask(g, self.pc.floor_height, margin=self.pc.floor_margin, min_opacity=self.pc.min_opacity)
 
-    def __call__(self, g: Gaussians, frames) -> dict:
+    def __call__(self, g: Gaussians, frames) -> Evaluation:
         from ..metrics import closest_distance, path_w2
         from ..risk import path_risk
 
@@ -119,16 +121,16 @@ class Evaluator:
         mu, sigma = closest_distance(self.path, g, self.pc.eps, obstacle_mask=obst)
         per, mean, joint = path_w2(mu, sigma, self.d_hat, self.sigma_hat)
         cov = surface_coverage(self.samples, frames)
-        return {
-            "floor_scored": self.floor_scored(g, np.asarray(index)),
-            "alpha": np.asarray(alpha, np.float64).tolist(),
-            "closest": np.asarray(index).astype(int).tolist(),
-            "mu": np.asarray(mu, np.float64).tolist(),
-            "sigma": np.asarray(sigma, np.float64).tolist(),
-            "w2": np.asarray(per, np.float64).tolist(),
-            "w2_mean": float(mean),
-            "w2_joint": float(joint),
-            "num_gaussians": int(np.asarray(g.active_bool).sum()),
-            "obstacle_gaussians": int(np.asarray(obst).sum()),
-            "coverage": float(cov.mean()) if len(cov) else float("nan"),
-        }
+        return Evaluation(
+            floor_scored=self.floor_scored(g, np.asarray(index)),
+            alpha=np.asarray(alpha, np.float64).tolist(),
+            closest=np.asarray(index).astype(int).tolist(),
+            mu=np.asarray(mu, np.float64).tolist(),
+            sigma=np.asarray(sigma, np.float64).tolist(),
+            w2=np.asarray(per, np.float64).tolist(),
+            w2_mean=float(mean),
+            w2_joint=float(joint),
+            num_gaussians=int(np.asarray(g.active_bool).sum()),
+            obstacle_gaussians=int(np.asarray(obst).sum()),
+            coverage=float(cov.mean()) if len(cov) else float("nan"),
+        )

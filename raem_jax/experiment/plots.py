@@ -29,13 +29,14 @@ def _save(plt, fig, path) -> None:
 def plot_risk(path, alpha, mu, d_hat, *, eps: float, title: str = "") -> None:
     """Risk along the path against the true clearance: alpha_k, the map's mu_k and d_hat_k per waypoint.
 
-    Arguments:
-        path: the PNG to write.
-        alpha: AV@R risk per waypoint (K,).
-        mu: distance to the AV@R-closest Gaussian per waypoint (K,).
-        d_hat: the exact clearance per waypoint (K,).
-        eps: the AV@R level (for the legend).
-        title: the figure title.
+    **Arguments:**
+
+    - ``path``: the PNG to write.
+    - ``alpha``: AV@R risk per waypoint (K,).
+    - ``mu``: distance to the AV@R-closest Gaussian per waypoint (K,).
+    - ``d_hat``: the exact clearance per waypoint (K,).
+    - ``eps``: the AV@R level (for the legend).
+    - ``title``: the figure title.
     """
     plt, (fig, ax) = _figure(figsize=(6, 3.2))
     k = np.arange(len(d_hat))
@@ -55,14 +56,15 @@ def plot_risk(path, alpha, mu, d_hat, *, eps: float, title: str = "") -> None:
 def plot_environment(path, means, obstacle, mask, waypoints, views, *, title: str = "") -> None:
     """The masked environment from above: obstacle Gaussians, the mask M(p), the path, the chosen views.
 
-    Arguments:
-        path: the PNG to write.
-        means: Gaussian centers (N, 3) of the active Gaussians.
-        obstacle: bool (N,), the obstacle Gaussians (floor left out).
-        mask: bool (N,), M(p) (all False for none).
-        waypoints: the path (K, 3).
-        views: list of (position (3,), forward (3,), stage) of the captured views.
-        title: the figure title.
+    **Arguments:**
+
+    - ``path``: the PNG to write.
+    - ``means``: Gaussian centers (N, 3) of the active Gaussians.
+    - ``obstacle``: bool (N,), the obstacle Gaussians (floor left out).
+    - ``mask``: bool (N,), M(p) (all False for none).
+    - ``waypoints``: the path (K, 3).
+    - ``views``: list of (position (3,), forward (3,), stage) of the captured views.
+    - ``title``: the figure title.
     """
     plt, (fig, ax) = _figure(figsize=(5.5, 5.5))
     m = np.asarray(means, float)
@@ -90,12 +92,13 @@ def plot_environment(path, means, obstacle, mask, waypoints, views, *, title: st
 def plot_uncertainty(path, before, after, rgb, *, title: str = "") -> None:
     """The uncertainty image of a chosen view before and after capturing it, beside its RGB.
 
-    Arguments:
-        path: the PNG to write.
-        before: uncertainty image (H, W) on the map and H_train before the capture.
-        after: the same after the capture and the fit.
-        rgb: the captured RGB (H, W, 3) uint8.
-        title: the figure title.
+    **Arguments:**
+
+    - ``path``: the PNG to write.
+    - ``before``: uncertainty image (H, W) on the map and H_train before the capture.
+    - ``after``: the same after the capture and the fit.
+    - ``rgb``: the captured RGB (H, W, 3) uint8.
+    - ``title``: the figure title.
     """
     plt, (fig, axes) = _figure(1, 3, figsize=(9, 3.2))
     before, after = np.asarray(before, float), np.asarray(after, float)
@@ -116,12 +119,13 @@ def plot_uncertainty(path, before, after, rgb, *, title: str = "") -> None:
 def plot_w2_steps(path, steps, w2_mean, stages, *, title: str = "") -> None:
     """Mean W2 over the path after each step, coloured by stage.
 
-    Arguments:
-        path: the PNG to write.
-        steps: step indices.
-        w2_mean: mean W2 after each step.
-        stages: the stage of each step (0 initial, 1, 2).
-        title: the figure title.
+    **Arguments:**
+
+    - ``path``: the PNG to write.
+    - ``steps``: step indices.
+    - ``w2_mean``: mean W2 after each step.
+    - ``stages``: the stage of each step (0 initial, 1, 2).
+    - ``title``: the figure title.
     """
     plt, (fig, ax) = _figure(figsize=(6, 3))
     steps, w2 = np.asarray(steps), np.asarray(w2_mean, float)

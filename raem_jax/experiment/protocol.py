@@ -41,21 +41,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import config as _config
 from ..camera import Camera, look_at, stack_cameras
 from ..frames import Frame, camera_to_dict, write_frame
 from ..gaussians import Gaussians
 from ..mapping import Mapper
 from ..ply import save_ply
-from ..policies import UNSEEN_MASK, PolicyConfig, get_policy, policy_mask
+from ..policies import BETA1, BETA2, RaEMFisherRF, policy_mask
 from . import plots, rundir
-from .config import ExperimentConfig, ProtocolConfig, stage1_policy
+from .config import ExperimentConfig, ProtocolConfig, dump_experiment_config, load_run_config, stage1_policy, upgrade_record
 from .evaluation import Evaluator
+from .records import RunMetrics, SelectionRecord, StepRecord, phase_timer
 
 __all__ = ["Results", "build_scene", "initial_cameras", "run_experiment", "stage1_key"]
-
-#: The paper's RaEM radius parameters (SPEC 7); every step records the mask they give on its map.
-PAPER_BETA1, PAPER_BETA2 = 0.2, 1.0
 
 #: Progress callback: ``progress(step, total_steps, phase, detail=None)``; phase e.g. "stage 1: score
 #: 250 candidates", detail e.g. "iteration 12/60" (frequent updates within a phase).
@@ -68,8 +65,8 @@ class Results:
 
     out_dir: Path
     config: ExperimentConfig
-    metrics: dict
-    steps: tuple[dict, ...]
+    metrics: RunMetrics
+    steps: tuple[StepRecord, ...]
     gaussians: Gaussians
 
 
@@ -102,21 +99,16 @@ def initial_cameras(config: ExperimentConfig, scene) -> list[Camera]:
 def stage1_key(config: ExperimentConfig) -> str:
     """The part of ``config`` that stage 1 depends on, as TOML: runs with equal keys share stage 1.
 
-    The stage-2 policy and protocol fields are set to neutral values; the mask parameters too when
-    the stage-1 policy is unmasked.
+    The policy section becomes the stage-1 policy's (only its own table is written) and the
+    stage-2 protocol fields are set to neutral values.
     """
-    name = stage1_policy(config)
-    pol = dataclasses.replace(config.policy, name=name, stage1=None)
-    if not get_policy(name).masked:
-        pol = dataclasses.replace(pol, beta1=0.2, beta2=1.0, radius=1.0)
-    if not get_policy(name).diagnostic:
-        pol = dataclasses.replace(pol, oracle_subset=PolicyConfig().oracle_subset)
+    pol = dataclasses.replace(config.policy, name=stage1_policy(config), stage1=None)
     d = ProtocolConfig()
     prot = dataclasses.replace(
         config.protocol, stage2_views=d.stage2_views, stage2_candidates=d.stage2_candidates, stage2_radius=d.stage2_radius,
         stage2_aim=d.stage2_aim,
     )
-    return _config.dump_config(dataclasses.replace(config, policy=pol, protocol=prot))
+    return dump_experiment_config(dataclasses.replace(config, policy=pol, protocol=prot))
 
 
 # --------------------------------------------------------------------------------- the run
@@ -171,9 +163,9 @@ class _Run:
         write_frame(self.out / "frames", index, frame)
         return ms
 
-    def commit(self, record: dict) -> None:
+    def commit(self, record: StepRecord) -> None:
         """Save the mapper after this step, then log the step (the commit point), then drop older states."""
-        step = record["step"]
+        step = record.step
         (self.out / rundir.STATE_DIR).mkdir(parents=True, exist_ok=True)
         self.mapper.save(rundir.state_path(self.out, step))
         if step == self.config.protocol.stage1_views:
@@ -194,84 +186,84 @@ class _Run:
 
         import jax
 
-        t0 = time.perf_counter()
         out = []
-        for n, i in enumerate(indices):
-            self.progress(step, self.total, f"oracle: capture and fit candidate {n + 1}/{len(indices)}")
-            frame = self.capture(jax.tree.map(lambda x: x[i], cands))
-            mapper = copy.deepcopy(self.mapper)
-            ms = mapper.add_frame(frame)
-            w2 = self.evaluate(mapper.gaussians, mapper.frames)["w2_mean"]
-            tried[int(i)] = (frame, mapper, ms, w2)
-            out.append(w2)
-        wall["oracle"] = wall.get("oracle", 0.0) + time.perf_counter() - t0
+        with phase_timer(wall, "oracle"):
+            for n, i in enumerate(indices):
+                self.progress(step, self.total, f"oracle: capture and fit candidate {n + 1}/{len(indices)}")
+                frame = self.capture(jax.tree.map(lambda x: x[i], cands))
+                mapper = copy.deepcopy(self.mapper)
+                ms = mapper.add_frame(frame)
+                w2 = self.evaluate(mapper.gaussians, mapper.frames).w2_mean
+                tried[int(i)] = (frame, mapper, ms, w2)
+                out.append(w2)
         return np.asarray(out, np.float64)
 
     # ------------------------------------------------------------------ steps
-    def initial_step(self) -> dict:
-        t0 = time.perf_counter()
-        cams = initial_cameras(self.config, self.scene)
+    def initial_step(self) -> StepRecord:
         wall = {"capture": 0.0, "fit": 0.0}
-        mapping_steps, poses = [], []
-        for cam in cams:
-            self.progress(0, self.total, "initial view: capture")
-            t = time.perf_counter()
-            frame = self.capture(cam)
-            wall["capture"] += time.perf_counter() - t
-            phase = f"initial view: fit ({self.config.mapping.iterations} iterations)"
-            self.progress(0, self.total, phase)
-            t = time.perf_counter()
-            mapping_steps.append(self.fit(frame, 0, phase).to_dict())
-            wall["fit"] += time.perf_counter() - t
-            poses.append(camera_to_dict(cam))
-        t = time.perf_counter()
-        ev = self.evaluate(self.mapper.gaussians, self.mapper.frames)
-        wall["evaluate"] = time.perf_counter() - t
-        wall["total"] = time.perf_counter() - t0
-        return {"step": 0, "stage": 0, "policy": None, "chosen_poses": poses, "mapping": mapping_steps, **ev, "wall_s": wall}
+        with phase_timer(wall, "total"):
+            cams = initial_cameras(self.config, self.scene)
+            mapping_steps, poses = [], []
+            for cam in cams:
+                self.progress(0, self.total, "initial view: capture")
+                with phase_timer(wall, "capture"):
+                    frame = self.capture(cam)
+                phase = f"initial view: fit ({self.config.mapping.iterations} iterations)"
+                self.progress(0, self.total, phase)
+                with phase_timer(wall, "fit"):
+                    mapping_steps.append(self.fit(frame, 0, phase).to_dict())
+                poses.append(camera_to_dict(cam))
+            with phase_timer(wall, "evaluate"):
+                ev = self.evaluate(self.mapper.gaussians, self.mapper.frames)
+        return StepRecord(step=0, stage=0, policy=None, chosen_poses=poses, mapping=mapping_steps, evaluation=ev, wall_s=wall)
 
-    def selection_step(self, step: int, h_train=None) -> tuple[dict, object]:
+    def selection_step(self, step: int, h_train=None) -> tuple[StepRecord, object]:
         """One NBV step; returns its record and H_train on the new map (reused by the next step)."""
+        wall: dict[str, float] = {}
+        with phase_timer(wall, "total"):
+            record, h_next = self._selection_step(step, h_train, wall)
+        return dataclasses.replace(record, wall_s=wall), h_next
+
+    def _selection_step(self, step: int, h_train, wall: dict) -> tuple[StepRecord, object]:
         import jax
 
         from ..candidates import sample_candidate_cameras
         from ..fisher import accumulate, uncertainty_image
         from ..policies import GroundTruth, TrainState, select
 
-        t0 = time.perf_counter()
         cfg, prot, cap = self.config, self.config.protocol, self.config.capture
         stage = self.stage(step)
         name = stage1_policy(cfg) if stage == 1 else cfg.policy.name
+        policy = cfg.policy.policy(name)
         g = self.mapper.gaussians
-        wall = {}
 
         self.progress(step, self.total, f"stage {stage}: sample candidates")
-        t = time.perf_counter()
-        if stage == 1:
-            around, n_cand, radius, aim = "path", prot.stage1_candidates, prot.stage1_radius, prot.stage1_aim
-        else:
-            obst = np.asarray(self.evaluate.obstacles(g))
-            means = np.asarray(g.means, np.float64)[obst]
-            around = means.mean(0) if len(means) else np.asarray(self.scene.path, float).mean(0)
-            n_cand, radius, aim = prot.stage2_candidates, prot.stage2_radius, prot.stage2_aim
-        cands = sample_candidate_cameras(
-            self.scene, n_cand, around=around, radius=radius, heights=prot.heights, clearance=prot.clearance,
-            seed=np.random.default_rng([cfg.seed, step]), width=cap.width, height=cap.height, fov_deg=cap.fov_deg,
-            aim=aim, pitch_deg=prot.pitch_deg,
-        )
-        wall["sample"] = time.perf_counter() - t
+        with phase_timer(wall, "sample"):
+            if stage == 1:
+                around, n_cand, radius, aim = "path", prot.stage1_candidates, prot.stage1_radius, prot.stage1_aim
+            else:
+                obst = np.asarray(self.evaluate.obstacles(g))
+                means = np.asarray(g.means, np.float64)[obst]
+                around = means.mean(0) if len(means) else np.asarray(self.scene.path, float).mean(0)
+                n_cand, radius, aim = prot.stage2_candidates, prot.stage2_radius, prot.stage2_aim
+            cands = sample_candidate_cameras(
+                self.scene, n_cand, around=around, radius=radius, heights=prot.heights, clearance=prot.clearance,
+                seed=np.random.default_rng([cfg.seed, step]), width=cap.width, height=cap.height, fov_deg=cap.fov_deg,
+                aim=aim, pitch_deg=prot.pitch_deg,
+            )
 
         self.progress(step, self.total, f"stage {stage}: score {n_cand} candidates ({name})")
-        t = time.perf_counter()
-        cams = stack_cameras([f.camera for f in self.mapper.frames])
-        if h_train is None:
-            h_train = accumulate(g, cams, depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
-        key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
-        tried: dict[int, tuple] = {}  # the oracle's fits, by candidate index
-        truth = GroundTruth(self.scene.path, lambda idx: self.try_candidates(cands, idx, step, tried, wall))
-        sel = select(name, g, self.scene.path, cands, TrainState(h_train, cams, truth), key, config=self.pc)
-        scores = np.asarray(sel.scores, np.float64)
-        wall["score"] = time.perf_counter() - t - wall.get("oracle", 0.0)
+        with phase_timer(wall, "score"):  # the oracle's captures and fits are its own phase, taken out below
+            cams = stack_cameras([f.camera for f in self.mapper.frames])
+            if h_train is None:
+                h_train = accumulate(g, cams, depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
+            key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
+            tried: dict[int, tuple] = {}  # the oracle's fits, by candidate index
+            picks = tuple(cfg.policy.policy(p) for p in type(policy).uses)
+            truth = GroundTruth(self.scene.path, lambda idx: self.try_candidates(cands, idx, step, tried, wall), picks)
+            sel = select(policy, g, self.scene.path, cands, TrainState(h_train, cams, truth), key, config=self.pc)
+            scores = np.asarray(sel.scores, np.float64)
+        wall["score"] -= wall.get("oracle", 0.0)
 
         chosen = jax.tree.map(lambda x: x[sel.index], cands)
         before = np.asarray(uncertainty_image(g, chosen, h_train, lam=self.pc.lam))
@@ -282,68 +274,58 @@ class _Run:
             wall["capture"] = wall["fit"] = 0.0
         else:
             self.progress(step, self.total, f"stage {stage}: capture")
-            t = time.perf_counter()
-            frame = self.capture(chosen)
-            wall["capture"] = time.perf_counter() - t
+            with phase_timer(wall, "capture"):
+                frame = self.capture(chosen)
             self.progress(step, self.total, phase)
-            t = time.perf_counter()
-            ms = self.fit(frame, step, phase)
-            wall["fit"] = time.perf_counter() - t
+            with phase_timer(wall, "fit"):
+                ms = self.fit(frame, step, phase)
 
         self.progress(step, self.total, f"stage {stage}: evaluate")
-        t = time.perf_counter()
-        g2 = self.mapper.gaussians
-        ev = self.evaluate(g2, self.mapper.frames)
-        h_next = accumulate(g2, stack_cameras([f.camera for f in self.mapper.frames]), depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
-        after = np.asarray(uncertainty_image(g2, chosen, h_next, lam=self.pc.lam))
-        wall["evaluate"] = time.perf_counter() - t
+        with phase_timer(wall, "evaluate"):
+            g2 = self.mapper.gaussians
+            ev = self.evaluate(g2, self.mapper.frames)
+            h_next = accumulate(g2, stack_cameras([f.camera for f in self.mapper.frames]), depth_weight=self.pc.depth_weight, chunk=self.pc.chunk)
+            after = np.asarray(uncertainty_image(g2, chosen, h_next, lam=self.pc.lam))
         if cfg.evaluation.plots:
             plots.plot_uncertainty(
                 self.out / "plots" / "uncertainty" / f"step_{step:03d}.png", before, after, frame.rgb,
                 title=f"step {step} (stage {stage}, {name}): the chosen view",
             )
-        masked = get_policy(name).masked
-        paper = dataclasses.replace(self.pc, beta1=PAPER_BETA1, beta2=PAPER_BETA2)
-        paper_mask = int(np.asarray(policy_mask("raem_fisherrf", g, self.scene.path, paper)).sum())
-        wall["total"] = time.perf_counter() - t0
-        record = {
-            "step": step,
-            "stage": stage,
-            "policy": name,
-            "candidates": {
+        paper = RaEMFisherRF(beta1=BETA1, beta2=BETA2)
+        selection = SelectionRecord(
+            candidates={
                 "around": around if isinstance(around, str) else np.asarray(around, float).tolist(),
                 "radius": radius,
                 "aim": aim,
                 "w2c": np.asarray(cands.w2c, np.float64).tolist(),
             },
-            "scores": scores.tolist(),
-            "choice": sel.index,
-            "chosen_poses": [camera_to_dict(chosen)],
-            "masked_policy": masked,
-            "mask_size": sel.mask_size,
-            "mask_seen": sel.mask_seen,
-            "mask_empty": bool(masked and sel.mask_size == 0),
-            "fallback": sel.fallback,
-            "oracle_w2": {str(i): v[3] for i, v in sorted(tried.items())} if tried else None,
-            "raem_mask_size_paper": paper_mask,
-            "uncertainty_sum": {"before": float(before.sum()), "after": float(after.sum())},
-            "mapping": [ms.to_dict()],
-            **ev,
-            "wall_s": wall,
-        }
+            scores=scores.tolist(),
+            choice=sel.index,
+            masked_policy=policy.masked,
+            mask_size=sel.mask_size,
+            mask_seen=sel.mask_seen,
+            mask_empty=bool(policy.masked and sel.mask_size == 0),
+            fallback=sel.fallback,
+            oracle_w2={str(i): v[3] for i, v in sorted(tried.items())} if tried else None,
+            raem_mask_size_paper=int(np.asarray(policy_mask(paper, g, self.scene.path, self.pc)).sum()),
+            uncertainty_sum={"before": float(before.sum()), "after": float(after.sum())},
+        )
+        record = StepRecord(
+            step=step, stage=stage, policy=name, chosen_poses=[camera_to_dict(chosen)], selection=selection,
+            mapping=[ms.to_dict()], evaluation=ev, wall_s=wall,
+        )  # fmt: skip
         return record, h_next
 
     # ------------------------------------------------------------------ stage-1 reuse
-    def reuse_stage1(self, source: Path) -> list[dict]:
+    def reuse_stage1(self, source: Path) -> list[StepRecord]:
         """Start from the saved stage 1 of the run in ``source``; returns the copied records."""
-        records = rundir.read_steps(source)[: self.config.protocol.stage1_views + 1]
+        records = [dataclasses.replace(r, reused_from=str(source)) for r in rundir.read_steps(source)[: self.config.protocol.stage1_views + 1]]
         self.mapper = Mapper.restore(rundir.state_path(source, None))
         for i, f in enumerate(self.mapper.frames):
             write_frame(self.out / "frames", i, f)
         plots_src = source / "plots" / "uncertainty"
         for r in records:
-            r["reused_from"] = str(source)
-            png = plots_src / f"step_{r['step']:03d}.png"
+            png = plots_src / f"step_{r.step:03d}.png"
             if png.is_file():
                 dst = self.out / "plots" / "uncertainty" / png.name
                 rundir.atomic_write(dst, lambda tmp, png=png: shutil.copyfile(png, tmp))
@@ -353,72 +335,45 @@ class _Run:
         return records
 
     # ------------------------------------------------------------------ the end
-    def finish(self, records: list[dict], t_run: float) -> Results:
+    def finish(self, records: list[StepRecord], t_run: float) -> Results:
         g = self.mapper.gaussians
         save_ply(self.out / "map.ply", g)
-        last = records[-1]
-        phases = ("sample", "score", "oracle", "capture", "fit", "evaluate")
-        wall = {p: float(sum(r["wall_s"].get(p, 0.0) for r in records)) for p in phases}
-        wall["steps"] = float(sum(r["wall_s"]["total"] for r in records))
-        stage2 = [r for r in records if r["stage"] == 2]
-        metrics = {
-            "scene": self.scene.name,
-            "policy": self.config.policy.name,
-            "stage1_policy": stage1_policy(self.config),
-            "seed": self.config.seed,
-            "steps": len(records),
-            "views": len(self.mapper.frames),
-            "w2_mean": last["w2_mean"],
-            "w2_joint": last["w2_joint"],
-            "w2_per_waypoint": last["w2"],
-            "alpha": last["alpha"],
-            "closest": last["closest"],
-            "mu": last["mu"],
-            "sigma": last["sigma"],
-            "d_hat": np.asarray(self.evaluate.d_hat, float).tolist(),
-            "sigma_hat": self.config.evaluation.sigma_hat,
-            "eps": self.pc.eps,
-            "num_gaussians": last["num_gaussians"],
-            "coverage": last["coverage"],
-            "floor_scored": last["floor_scored"],
-            "w2_mean_per_step": [r["w2_mean"] for r in records],
-            "w2_mean_after_stage1": next((r["w2_mean"] for r in records if r["step"] == self.config.protocol.stage1_views), None),
-            "mask_sizes_stage2": [r["mask_size"] for r in stage2],
-            "raem_mask_sizes_paper_stage2": [r["raem_mask_size_paper"] for r in stage2],
-            "mask_seen_stage2": [r.get("mask_seen") for r in stage2],
-            "mask_empty_steps": [r["step"] for r in records if r.get("mask_empty")],
-            "mask_unseen_steps": [r["step"] for r in records if r.get("fallback") == UNSEEN_MASK],
-            "fallback_steps": [r["step"] for r in records if r.get("fallback")],
-            "aim": {"stage1": self.config.protocol.stage1_aim, "stage2": self.config.protocol.stage2_aim},
-            "wall_s": wall,
-        }
+        prot = self.config.protocol
+        metrics = RunMetrics.of_run(
+            records, scene=self.scene.name, policy=self.config.policy.name, stage1_policy=stage1_policy(self.config),
+            seed=self.config.seed, views=len(self.mapper.frames), d_hat=np.asarray(self.evaluate.d_hat, float).tolist(),
+            sigma_hat=self.config.evaluation.sigma_hat, eps=self.pc.eps, stage1_views=prot.stage1_views,
+            aim={"stage1": prot.stage1_aim, "stage2": prot.stage2_aim},
+        )  # fmt: skip
         if self.config.evaluation.plots:
-            t = time.perf_counter()
-            self._plots(g, records, metrics)
-            wall["plots"] = time.perf_counter() - t
-        wall["run"] = time.perf_counter() - t_run  # this invocation (a resumed run counts its own part)
-        rundir.atomic_write_text(self.out / "metrics.json", rundir.dumps(metrics, indent=1) + "\n")
+            with phase_timer(metrics.wall_s, "plots"):
+                self._plots(g, records, metrics)
+        metrics.wall_s["run"] = time.perf_counter() - t_run  # this invocation (a resumed run counts its own part)
+        rundir.atomic_write_text(self.out / rundir.METRICS_FILE, rundir.dumps(metrics.to_dict(), indent=1) + "\n")
         return Results(self.out, self.config, metrics, tuple(records), g)
 
-    def _plots(self, g: Gaussians, records: list[dict], metrics: dict) -> None:
-        title = f"{self.scene.name}, {self.config.policy.name} (stage 1: {metrics['stage1_policy']})"
-        plots.plot_risk(self.out / "plots" / "risk.png", metrics["alpha"], metrics["mu"], metrics["d_hat"], eps=self.pc.eps, title=title)
-        name = self.config.policy.name if get_policy(self.config.policy.name).masked else "raem_fisherrf"
-        mask = policy_mask(name, g, self.scene.path, self.pc)
+    def _plots(self, g: Gaussians, records: list[StepRecord], metrics: RunMetrics) -> None:
+        title = f"{self.scene.name}, {self.config.policy.name} (stage 1: {metrics.stage1_policy})"
+        plots.plot_risk(self.out / "plots" / "risk.png", metrics.alpha, metrics.mu, metrics.d_hat, eps=self.pc.eps, title=title)
+        policy = self.config.policy.policy()
+        if not policy.masked:
+            policy = self.config.policy.policy("raem_fisherrf")
+        name = policy.name
+        mask = policy_mask(policy, g, self.scene.path, self.pc)
         act = np.asarray(g.active_bool)
         obst = np.asarray(self.evaluate.obstacles(g))
         views = []
         for r in records:
-            for pose in r["chosen_poses"]:
+            for pose in r.chosen_poses:
                 c2w = np.linalg.inv(np.asarray(pose["w2c"]))
-                views.append((c2w[:3, 3], c2w[:3, 2], r["stage"]))
+                views.append((c2w[:3, 3], c2w[:3, 2], r.stage))
         plots.plot_environment(
             self.out / "plots" / "environment.png", np.asarray(g.means)[act], obst[act], np.asarray(mask)[act],
             self.scene.path, views, title=f"{title}; mask M(p) of {name} on the final map",
         )
         plots.plot_w2_steps(
-            self.out / "plots" / "w2_steps.png", [r["step"] for r in records], [r["w2_mean"] for r in records],
-            [r["stage"] for r in records], title=title,
+            self.out / "plots" / "w2_steps.png", [r.step for r in records], [r.evaluation.w2_mean for r in records],
+            [r.stage for r in records], title=title,
         )
 
 
@@ -432,20 +387,20 @@ def run_experiment(
 ) -> Results:
     """Run the staged protocol of ``config`` into ``out_dir`` (resuming an earlier run there).
 
-    Arguments:
-        config: the experiment.
-        out_dir: the run directory (SPEC 11). An earlier run of the same config there is resumed
-            after its last finished step; a run of another config is an error unless ``force``.
-        force: start afresh on a run directory of another config, or on an earlier run that cannot
-            resume (its ``config.toml``, step log or saved mapper state cannot be read).
-        stage1_from: a run directory whose finished stage 1 this run starts from (same
-            :func:`stage1_key`); the result equals running stage 1 again.
-        progress: called as ``progress(step, total_steps, phase)`` before each phase, and with
-            ``detail=`` within a phase (every mapping iteration).
+    **Arguments:**
 
-    Returns:
-        :class:`Results`. Raises ``ValueError`` (:class:`~raem_jax.experiment.rundir.RunDirError`,
-        :class:`~raem_jax.config.ConfigError`, scene errors) for bad input, before any work.
+    - ``config``: the experiment.
+    - ``out_dir``: the run directory (SPEC 11). An earlier run of the same config there is resumed
+      after its last finished step; a run of another config is an error unless ``force``.
+    - ``force``: start afresh on a run directory of another config, or on an earlier run that cannot
+      resume (its ``config.toml``, step log or saved mapper state cannot be read).
+    - ``stage1_from``: a run directory whose finished stage 1 this run starts from (same
+      :func:`stage1_key`); the result equals running stage 1 again.
+    - ``progress``: called as ``progress(step, total_steps, phase)`` before each phase, and with
+      ``detail=`` within a phase (every mapping iteration).
+
+    **Returns:** :class:`Results`. Raises ``ValueError`` (:class:`~raem_jax.experiment.rundir.RunDirError`,
+    :class:`~raem_jax.config.ConfigError`, scene errors) for bad input, before any work.
     """
     if not isinstance(config, ExperimentConfig):
         raise TypeError(f"run_experiment: expected an ExperimentConfig, got {type(config).__name__}")
@@ -454,18 +409,18 @@ def run_experiment(
     if stage1_from is not None:
         stage1_from = Path(stage1_from)
         if not (stage1_from / rundir.CONFIG_FILE).is_file():
-            raise rundir.RunDirError(f"--stage1-from {stage1_from}: not a run directory (no {rundir.CONFIG_FILE})")
+            raise rundir.RunDirError(f"stage1_from {stage1_from}: not a run directory (no {rundir.CONFIG_FILE})")
         if stage1_from.resolve() == out.resolve():
-            raise rundir.RunDirError("--stage1-from: the source must be another run directory")
-        source_config = _config.load_config(ExperimentConfig, stage1_from / rundir.CONFIG_FILE)
+            raise rundir.RunDirError("stage1_from: the source must be another run directory")
+        source_config = load_run_config(stage1_from / rundir.CONFIG_FILE)
         if stage1_key(source_config) != stage1_key(config):
             raise rundir.RunDirError(
-                f"--stage1-from {stage1_from}: its stage 1 differs from this config's "
+                f"stage1_from {stage1_from}: its stage 1 differs from this config's "
                 "(scene, capture, protocol, mapping, stage-1 policy or seed)"
             )
         n1 = config.protocol.stage1_views + 1
-        if not rundir.state_path(stage1_from, None).is_file() or len(rundir.read_steps(stage1_from)) < n1:
-            raise rundir.RunDirError(f"--stage1-from {stage1_from}: the run has not finished stage 1")
+        if not rundir.state_path(stage1_from, None).is_file() or rundir.finished_steps(stage1_from) < n1:
+            raise rundir.RunDirError(f"stage1_from {stage1_from}: the run has not finished stage 1")
     for what, f in (("mesh", config.scene.mesh), ("path", config.scene.path)):
         if f is not None and not Path(f).is_file():
             raise ValueError(f"scene.{what}: file not found: {f}")
@@ -486,7 +441,8 @@ def run_experiment(
             raise rundir.RunDirError(f"{state}: the saved mapper state of step {step} cannot be read ({reason}); {rundir.FORCE_HINT}") from None
 
     # Nothing is written before the run directory, its saved state and the scene are known good.
-    text = _config.dump_config(config)
+    text = dump_experiment_config(config)
+    upgrade_record(out, config)
     resume = rundir.inspect(out, text, force=force)
     records, mapper = [], None
     if resume:

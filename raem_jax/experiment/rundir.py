@@ -25,6 +25,7 @@ import tomllib
 from pathlib import Path
 
 from .._checks import atomic_write as _atomic_write
+from .records import RunMetrics, StepRecord
 
 __all__ = [
     "FORCE_HINT",
@@ -35,6 +36,8 @@ __all__ = [
     "atomic_write_text",
     "inspect",
     "prepare",
+    "finished_steps",
+    "read_metrics",
     "read_steps",
     "start",
     "state_path",
@@ -42,12 +45,14 @@ __all__ = [
 
 CONFIG_FILE = "config.toml"
 STEPS_FILE = "steps.jsonl"
+METRICS_FILE = "metrics.json"
 STATE_DIR = "state"
 STAGE1_STATE = "stage1.mapper"
 #: What a run writes; ``--force`` removes these and nothing else.
-RUN_ENTRIES = (CONFIG_FILE, STEPS_FILE, STATE_DIR, "frames", "map.ply", "metrics.json", "plots")
+RUN_ENTRIES = (CONFIG_FILE, STEPS_FILE, STATE_DIR, "frames", "map.ply", METRICS_FILE, "plots")
 #: How an error that a fresh start would clear ends (the command line says ``--force`` instead).
 FORCE_HINT = "start it afresh with force=True"
+OTHER_OUT = "choose another output directory"
 
 
 class RunDirError(ValueError):
@@ -57,9 +62,10 @@ class RunDirError(ValueError):
 def atomic_write(path, write) -> None:
     """Call ``write(tmp)`` on a temporary path beside ``path``, then rename it into place.
 
-    Arguments:
-        path: the destination file.
-        write: a function writing the file's content to the path it is given.
+    **Arguments:**
+
+    - ``path``: the destination file.
+    - ``write``: a function writing the file's content to the path it is given.
     """
     _atomic_write(path, write)
 
@@ -88,16 +94,16 @@ def dumps(obj, indent=None) -> str:
 def inspect(out_dir, config_text: str, *, force: bool = False) -> bool:
     """What :func:`prepare` finds in ``out_dir``, without writing anything; True when it resumes an earlier run.
 
-    Arguments:
-        out_dir: the run directory (absent, empty, or holding a run).
-        config_text: the resolved config as TOML (``dump_config``).
-        force: a run directory of another config, or one whose ``config.toml`` cannot be read,
-            is to be started afresh (False is returned).
+    **Arguments:**
 
-    Returns:
-        Whether the directory holds an earlier run of the same config (to be resumed). Raises
-        :class:`RunDirError` for a non-empty directory that is not a run directory, and without
-        ``force`` for a run directory of another config or an unreadable ``config.toml``.
+    - ``out_dir``: the run directory (absent, empty, or holding a run).
+    - ``config_text``: the resolved config as TOML (``dump_config``).
+    - ``force``: a run directory of another config, or one whose ``config.toml`` cannot be read,
+      is to be started afresh (False is returned).
+
+    **Returns:** Whether the directory holds an earlier run of the same config (to be resumed). Raises
+    :class:`RunDirError` for a non-empty directory that is not a run directory, and without
+    ``force`` for a run directory of another config or an unreadable ``config.toml``.
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -106,7 +112,7 @@ def inspect(out_dir, config_text: str, *, force: bool = False) -> bool:
         return False
     cfg = out / CONFIG_FILE
     if not cfg.is_file():
-        raise RunDirError(f"output directory {out} is not empty and holds no run (no {CONFIG_FILE}); choose another --out")
+        raise RunDirError(f"output directory {out} is not empty and holds no run (no {CONFIG_FILE}); {OTHER_OUT}")
     try:
         text = cfg.read_text()
         tomllib.loads(text)
@@ -117,7 +123,7 @@ def inspect(out_dir, config_text: str, *, force: bool = False) -> bool:
     if text == config_text:
         return True
     if not force:
-        raise RunDirError(f"output directory {out} holds a run of a different config; use --force to start it afresh, or another --out")
+        raise RunDirError(f"output directory {out} holds a run of a different config; {FORCE_HINT}, or {OTHER_OUT}")
     return False
 
 
@@ -137,15 +143,15 @@ def start(out_dir, config_text: str) -> None:
 def prepare(out_dir, config_text: str, *, force: bool = False) -> bool:
     """Make ``out_dir`` ready for a run of ``config_text``; True when it resumes an earlier run.
 
-    Arguments:
-        out_dir: the run directory (created when absent).
-        config_text: the resolved config as TOML (``dump_config``).
-        force: start afresh on a run directory of another config, or one whose ``config.toml``
-            cannot be read (its run files are removed).
+    **Arguments:**
 
-    Returns:
-        Whether the directory holds an earlier run of the same config (to be resumed).
-        Raises :class:`RunDirError` as :func:`inspect` does.
+    - ``out_dir``: the run directory (created when absent).
+    - ``config_text``: the resolved config as TOML (``dump_config``).
+    - ``force``: start afresh on a run directory of another config, or one whose ``config.toml``
+      cannot be read (its run files are removed).
+
+    **Returns:** Whether the directory holds an earlier run of the same config (to be resumed).
+    Raises :class:`RunDirError` as :func:`inspect` does.
     """
     if inspect(out_dir, config_text, force=force):
         return True
@@ -159,9 +165,23 @@ def _reason(e: BaseException) -> str:
     return text.splitlines()[0]
 
 
-def read_steps(out_dir) -> list[dict]:
+def read_steps(out_dir) -> list[StepRecord]:
     """The finished steps' records of a run directory (``steps.jsonl``), in order."""
     p = Path(out_dir) / STEPS_FILE
+    try:
+        return [StepRecord.from_dict(r) for r in _step_objects(p)]
+    except (TypeError, ValueError) as e:
+        if isinstance(e, RunDirError):
+            raise
+        raise RunDirError(f"{p}: {e}; {FORCE_HINT}") from None
+
+
+def finished_steps(out_dir) -> int:
+    """How many steps of a run directory are finished (records in ``steps.jsonl``, read as JSON, in order)."""
+    return len(_step_objects(Path(out_dir) / STEPS_FILE))
+
+
+def _step_objects(p: Path) -> list[dict]:
     if not p.is_file():
         return []
     records = []
@@ -169,18 +189,27 @@ def read_steps(out_dir) -> list[dict]:
         try:
             records.append(json.loads(line))
         except json.JSONDecodeError as e:
-            raise RunDirError(f"{p}: line {n} is not valid JSON ({e}); remove the run directory or use --force") from None
+            raise RunDirError(f"{p}: line {n} is not valid JSON ({e}); {FORCE_HINT}") from None
     for k, r in enumerate(records):
-        if r.get("step") != k:
-            raise RunDirError(f"{p}: record {k} has step {r.get('step')!r}; the log is out of order")
+        if not isinstance(r, dict) or r.get("step") != k:
+            raise RunDirError(f"{p}: record {k} has step {r.get('step') if isinstance(r, dict) else r!r}; the log is out of order")
     return records
 
 
-def append_step(out_dir, record: dict) -> None:
+def append_step(out_dir, record: StepRecord) -> None:
     """Add one step's record to ``steps.jsonl`` (the whole file rewritten atomically)."""
     p = Path(out_dir) / STEPS_FILE
     old = p.read_text() if p.is_file() else ""
-    atomic_write_text(p, old + dumps(record) + "\n")
+    atomic_write_text(p, old + dumps(record.to_dict()) + "\n")
+
+
+def read_metrics(out_dir) -> RunMetrics:
+    """The metrics of a finished run (``metrics.json``); a RunDirError when it is missing or unreadable."""
+    p = Path(out_dir) / METRICS_FILE
+    try:
+        return RunMetrics.from_dict(json.loads(p.read_text()))
+    except (OSError, json.JSONDecodeError, TypeError, ValueError) as e:
+        raise RunDirError(f"{p}: cannot be read ({_reason(e)})") from None
 
 
 def state_path(out_dir, step: int | None = None) -> Path:

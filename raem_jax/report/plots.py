@@ -42,7 +42,7 @@ def plot_points(path: Path, runs, scenes, columns, title: str) -> None:
     fig, axes = _grid(plt, len(scenes))
     for ax, scene in zip(axes, scenes):
         for i, col in enumerate(columns):
-            v = [as_float(r.metrics["w2_mean"]) for r in runs if r.scene == scene and r.column == col]
+            v = [as_float(r.metrics.w2_mean) for r in runs if r.scene == scene and r.column == col]
             if not v:
                 continue
             ax.plot(np.full(len(v), i), v, "o", color="0.6", ms=4)
@@ -61,12 +61,12 @@ def plot_risk(path: Path, runs, scene, columns) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 3.4))
     d_hat = None
     for i, col in enumerate(columns):
-        sel = [r for r in runs if r.scene == scene and r.column == col and "alpha" in r.metrics]
+        sel = [r for r in runs if r.scene == scene and r.column == col and r.metrics.alpha]
         if not sel:
             continue
-        alpha = np.mean([[as_float(a) for a in r.metrics["alpha"]] for r in sel], axis=0)
+        alpha = np.mean([[as_float(a) for a in r.metrics.alpha] for r in sel], axis=0)
         ax.plot(range(len(alpha)), alpha, "o-", ms=3, color=f"C{i % 10}", label=f"{col} ({len(sel)} seeds)")
-        d_hat = d_hat if d_hat is not None else [as_float(d) for d in sel[0].metrics.get("d_hat", [])]
+        d_hat = d_hat if d_hat is not None else [as_float(d) for d in (sel[0].metrics.d_hat or [])]
     if d_hat:
         ax.plot(range(len(d_hat)), d_hat, "k--", lw=2, label="true clearance d_hat")
     ax.set_xlabel("waypoint k")
@@ -82,13 +82,13 @@ def plot_views(path: Path, runs, scenes, columns) -> None:
     fig, axes = _grid(plt, len(scenes))
     for ax, scene in zip(axes, scenes):
         for i, col in enumerate(columns):
-            sel = [r for r in runs if r.scene == scene and r.column == col and r.metrics.get("w2_mean_per_step")]
+            sel = [r for r in runs if r.scene == scene and r.column == col and r.metrics.w2_mean_per_step]
             if not sel:
                 continue
             curves = {}
             for r in sel:
-                steps = [as_float(w) for w in r.metrics["w2_mean_per_step"]]
-                first = int(r.metrics.get("views", len(steps))) - len(steps) + 1  # views after step 0
+                steps = [as_float(w) for w in r.metrics.w2_mean_per_step]
+                first = int(r.metrics.views or len(steps)) - len(steps) + 1  # views after step 0
                 for k, w in enumerate(steps):
                     curves.setdefault(first + k, []).append(w)
             xs = sorted(curves)

@@ -12,6 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..experiment import load_run_config
+from ..experiment.records import RunMetrics
+from ..policies import BETA1, get_policy, policy_names
+
 __all__ = [
     "ABSENT", "FLOOR", "METRICS", "PAIRS", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
     "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE",
@@ -21,7 +25,6 @@ __all__ = [
 #: Table I: (baseline policy, RaEM policy) pairs, and the floor.
 PAIRS = (("fisherrf", "raem_fisherrf"), ("ray_entropy", "raem_ray_entropy"))
 FLOOR = "random"
-PAPER_BETA1 = 0.2
 #: Table II's columns, in order.
 TABLE2 = (
     *(f"uniform_radius r={r:g}" for r in (3, 2, 1, 0.5, 0.1)),
@@ -29,7 +32,7 @@ TABLE2 = (
     "expected_distance",
 )
 #: Table II's paired reference: RaEM-FisherRF with the paper's beta1 (and beta2 = 1).
-TABLE2_REFERENCE = f"raem_fisherrf b1={PAPER_BETA1:g}"
+TABLE2_REFERENCE = f"raem_fisherrf b1={BETA1:g}"
 METRICS = ("w2_mean", "w2_joint")
 ABSENT = "–"
 
@@ -44,18 +47,22 @@ class ReportRun:
     column: str | None
     seed: int | None
     status: str  # "ok", "failed", "unfinished", "non-finite"
-    metrics: dict | None = None
+    metrics: RunMetrics | None = None
     error: str | None = None
     config_text: str | None = None
 
 
-def column_of(policy: str, beta1: float = 0.2, beta2: float = 1.0, radius: float = 1.0) -> str:
-    """The report's column of a run of ``policy`` with these parameters (module docstring)."""
-    if policy == "uniform_radius":
-        return f"uniform_radius r={radius:g}"
-    if policy.startswith("raem_"):
-        return f"{policy} b1={beta1:g}" + ("" if beta2 == 1.0 else f",b2={beta2:g}")
-    return policy
+def column_of(config_table: dict) -> str:
+    """The report's column of a run from its parsed ``config.toml``: the configured policy's
+    :attr:`~raem_jax.policies.Policy.column` (its name, then its parameters); the bare name for a
+    policy this process has not registered."""
+    name = config_table.get("policy", {}).get("name", "raem_fisherrf")
+    if name not in policy_names():
+        return name
+    try:
+        return load_run_config(config_table).policy.policy().column
+    except ValueError:
+        return name
 
 
 def as_float(x) -> float:
@@ -70,20 +77,22 @@ def _run_from_dir(d: Path) -> ReportRun:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         return ReportRun(d, None, None, None, None, "failed", error=f"config.toml is not valid TOML: {e}")
-    pol, scene = doc.get("policy", {}), doc.get("scene", {})
-    policy = pol.get("name", "raem_fisherrf")
-    column = column_of(policy, pol.get("beta1", 0.2), pol.get("beta2", 1.0), pol.get("radius", 1.0))
+    scene = doc.get("scene", {})
+    policy = doc.get("policy", {}).get("name", "raem_fisherrf")
+    column = column_of(doc)
     scene_name = scene.get("name") or (Path(scene["mesh"]).stem if "mesh" in scene else "default")
     seed = doc.get("seed", 0)
     mfile = d / "metrics.json"
     if not mfile.is_file():
         return ReportRun(d, scene_name, policy, column, seed, "unfinished", config_text=text)
     try:
-        m = json.loads(mfile.read_text())
+        m = RunMetrics.from_dict(json.loads(mfile.read_text()))
     except json.JSONDecodeError as e:
         return ReportRun(d, scene_name, policy, column, seed, "failed", error=f"metrics.json is not valid JSON: {e}", config_text=text)
-    scene_name = m.get("scene", scene_name)
-    if not all(math.isfinite(as_float(m.get(k))) for k in METRICS):
+    except (TypeError, ValueError) as e:
+        return ReportRun(d, scene_name, policy, column, seed, "failed", error=f"metrics.json: {e}", config_text=text)
+    scene_name = m.scene or scene_name
+    if not all(math.isfinite(as_float(getattr(m, k))) for k in METRICS):
         return ReportRun(d, scene_name, policy, column, seed, "non-finite", m, config_text=text)
     return ReportRun(d, scene_name, policy, column, seed, "ok", m, config_text=text)
 
@@ -91,13 +100,13 @@ def _run_from_dir(d: Path) -> ReportRun:
 def collect_runs(dirs: Sequence) -> list[ReportRun]:
     """Every run under ``dirs`` (run directories, or folders holding them at any depth), in path order.
 
-    Arguments:
-        dirs: sweep output directories or run directories.
+    **Arguments:**
 
-    Returns:
-        One :class:`ReportRun` per run directory (a folder with ``config.toml``), plus one per run
-        that a ``sweep.json`` lists as failed without a run directory. Raises ``ValueError`` for a
-        path that is not a directory or holds no run.
+    - ``dirs``: sweep output directories or run directories.
+
+    **Returns:** One :class:`ReportRun` per run directory (a folder with ``config.toml``), plus one per run
+    that a ``sweep.json`` lists as failed without a run directory. Raises ``ValueError`` for a
+    path that is not a directory or holds no run.
     """
     runs: list[ReportRun] = []
     seen: set[Path] = set()
@@ -151,10 +160,9 @@ def mean_ci(x) -> dict:
 def paired_comparison(base, raem) -> dict:
     """The paired comparison of equal-length ``base`` and ``raem`` values (module docstring).
 
-    Returns:
-        ``n``, ``diff`` (mean of ``base - raem``), ``diff_ci`` (95 % half-width), ``p`` (two-sided
-        paired t-test; None for n < 2 or zero spread), ``wins`` (pairs with ``raem < base``),
-        ``reduction_pct`` (``100 diff / mean(base)``).
+    **Returns:** ``n``, ``diff`` (mean of ``base - raem``), ``diff_ci`` (95 % half-width), ``p`` (two-sided
+    paired t-test; None for n < 2 or zero spread), ``wins`` (pairs with ``raem < base``),
+    ``reduction_pct`` (``100 diff / mean(base)``).
     """
     from scipy import stats
 
@@ -193,7 +201,7 @@ def scenes_of(runs) -> list[str]:
 
 def _values(runs, scene, column, metric) -> dict:
     """seed -> value of ``metric`` for the runs of ``column`` on ``scene`` (None: every scene)."""
-    return {(r.scene, r.seed): as_float(r.metrics[metric]) for r in runs if r.column == column and (scene is None or r.scene == scene)}
+    return {(r.scene, r.seed): as_float(getattr(r.metrics, metric)) for r in runs if r.column == column and (scene is None or r.scene == scene)}
 
 
 def raem_column(runs, policy: str) -> str | None:
@@ -202,7 +210,7 @@ def raem_column(runs, policy: str) -> str | None:
     for r in runs:
         if r.policy == policy:
             counts[r.column] = counts.get(r.column, 0) + 1
-    paper = column_of(policy, PAPER_BETA1)
+    paper = get_policy(policy).column if policy in policy_names() else policy  # the defaults are the paper's
     if paper in counts or not counts:
         return paper
     return max(sorted(counts), key=lambda c: counts[c])
@@ -211,13 +219,13 @@ def raem_column(runs, policy: str) -> str | None:
 def table1(runs: Sequence[ReportRun]) -> list[dict]:
     """Table I's rows: per metric, scene (then ``overall``) and pair, the baseline, RaEM and floor statistics.
 
-    Arguments:
-        runs: from :func:`collect_runs` (only ``ok`` runs count; one per scene, column and seed).
+    **Arguments:**
 
-    Returns:
-        Dicts with ``metric``, ``scene``, ``baseline``, ``raem`` (column names), ``baseline_stats``
-        and ``raem_stats`` and ``random_stats`` (:func:`mean_ci`), ``paired``
-        (:func:`paired_comparison`, or None without pairs).
+    - ``runs``: from :func:`collect_runs` (only ``ok`` runs count; one per scene, column and seed).
+
+    **Returns:** Dicts with ``metric``, ``scene``, ``baseline``, ``raem`` (column names), ``baseline_stats``
+    and ``raem_stats`` and ``random_stats`` (:func:`mean_ci`), ``paired``
+    (:func:`paired_comparison`, or None without pairs).
     """
     ok, _ = usable_runs(runs)
     rows = []
@@ -252,12 +260,11 @@ def table2(runs: Sequence[ReportRun]) -> list[dict]:
     (:data:`TABLE2_REFERENCE`): the runs of one scene and seed share their stage 1, so the pairs
     differ only in the stage-2 radius.
 
-    Returns:
-        Dicts with ``column``, ``scene``, ``w2_mean`` and ``w2_joint`` (:func:`mean_ci`),
-        ``empty_steps`` and ``stage2_steps`` (summed over the runs; None without runs),
-        ``runs_with_empty`` (runs with at least one empty mask) and ``paired``
-        (:func:`paired_comparison` of the column's W2 mean as the baseline against the reference
-        column's; None for the reference itself or without pairs).
+    **Returns:** Dicts with ``column``, ``scene``, ``w2_mean`` and ``w2_joint`` (:func:`mean_ci`),
+    ``empty_steps`` and ``stage2_steps`` (summed over the runs; None without runs),
+    ``runs_with_empty`` (runs with at least one empty mask) and ``paired``
+    (:func:`paired_comparison` of the column's W2 mean as the baseline against the reference
+    column's; None for the reference itself or without pairs).
     """
     ok, _ = usable_runs(runs)
     rows = []
@@ -269,10 +276,10 @@ def table2(runs: Sequence[ReportRun]) -> list[dict]:
             rows.append({
                 "column": column,
                 "scene": scene or "overall",
-                **{m: mean_ci([as_float(r.metrics[m]) for r in sel]) for m in METRICS},
-                "empty_steps": sum(len(r.metrics.get("mask_empty_steps", [])) for r in sel) if sel else None,
-                "stage2_steps": sum(len(r.metrics.get("mask_sizes_stage2", [])) for r in sel) if sel else None,
-                "runs_with_empty": sum(bool(r.metrics.get("mask_empty_steps")) for r in sel) if sel else None,
+                **{m: mean_ci([as_float(getattr(r.metrics, m)) for r in sel]) for m in METRICS},
+                "empty_steps": sum(len(r.metrics.mask_empty_steps or []) for r in sel) if sel else None,
+                "stage2_steps": sum(len(r.metrics.mask_sizes_stage2 or []) for r in sel) if sel else None,
+                "runs_with_empty": sum(bool(r.metrics.mask_empty_steps) for r in sel) if sel else None,
                 "paired": paired_comparison([b[k] for k in keys], [r[k] for k in keys]) if keys else None,
             })
     return rows
@@ -280,14 +287,12 @@ def table2(runs: Sequence[ReportRun]) -> list[dict]:
 
 def _diagnostic(policy: str | None) -> bool:
     """Whether ``policy`` is a registered diagnostic (the oracle ceiling), reported apart."""
-    from ..policies import get_policy, policy_names
-
     return policy in policy_names() and get_policy(policy).diagnostic
 
 
 def _aim(run: ReportRun) -> str:
     """The candidate heading rules of a run, ``stage 1 / stage 2`` (runs before the option: aimed)."""
-    aim = run.metrics.get("aim") or {"stage1": "anchor", "stage2": "anchor"}
+    aim = run.metrics.aim or {"stage1": "anchor", "stage2": "anchor"}
     return f"{aim['stage1']} / {aim['stage2']}"
 
 
@@ -298,26 +303,25 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
     A column's share of the oracle's gain pools the runs that have an oracle run of the same scene
     and seed (one shared stage 1): ``sum(gain) / sum(oracle gain)``.
 
-    Returns:
-        One dict per column (diagnostics last): ``column``, ``diagnostic``, ``aim`` (the heading
-        rules that ran, ``stage 1 / stage 2``), ``after_stage1`` and ``final`` (:func:`mean_ci` of
-        the W2 mean), ``gain`` (:func:`mean_ci` of the per-run gain), ``oracle_share`` (None without
-        oracle pairs) and ``oracle_pairs``, ``empty_steps``, ``unseen_steps`` and ``stage2_steps``
-        (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed),
-        ``per_view`` (the mean over the runs of the W2 mean after each step; None when they differ in steps).
+    **Returns:** One dict per column (diagnostics last): ``column``, ``diagnostic``, ``aim`` (the heading
+    rules that ran, ``stage 1 / stage 2``), ``after_stage1`` and ``final`` (:func:`mean_ci` of
+    the W2 mean), ``gain`` (:func:`mean_ci` of the per-run gain), ``oracle_share`` (None without
+    oracle pairs) and ``oracle_pairs``, ``empty_steps``, ``unseen_steps`` and ``stage2_steps``
+    (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed),
+    ``per_view`` (the mean over the runs of the W2 mean after each step; None when they differ in steps).
     """
     ok, _ = usable_runs(runs)
-    ok = [r for r in ok if r.metrics.get("w2_mean_after_stage1") is not None]
+    ok = [r for r in ok if r.metrics.w2_mean_after_stage1 is not None]
     columns = sorted(dict.fromkeys(r.column for r in ok), key=lambda c: _diagnostic(next(r.policy for r in ok if r.column == c)))
     oracle = {}
     for r in ok:
         if _diagnostic(r.policy):
-            oracle[(r.scene, r.seed)] = as_float(r.metrics["w2_mean_after_stage1"]) - as_float(r.metrics["w2_mean"])
+            oracle[(r.scene, r.seed)] = as_float(r.metrics.w2_mean_after_stage1) - as_float(r.metrics.w2_mean)
     rows = []
     for column in columns:
         sel = [r for r in ok if r.column == column]
-        s1 = [as_float(r.metrics["w2_mean_after_stage1"]) for r in sel]
-        final = [as_float(r.metrics["w2_mean"]) for r in sel]
+        s1 = [as_float(r.metrics.w2_mean_after_stage1) for r in sel]
+        final = [as_float(r.metrics.w2_mean) for r in sel]
         gains = {(r.scene, r.seed): a - b for r, a, b in zip(sel, s1, final)}
         pairs = [k for k in gains if k in oracle]
         total = sum(oracle[k] for k in pairs)
@@ -330,10 +334,10 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
             "gain": mean_ci(list(gains.values())),
             "oracle_share": sum(gains[k] for k in pairs) / total if pairs and total != 0 else None,
             "oracle_pairs": len(pairs),
-            "empty_steps": sum(len(r.metrics.get("mask_empty_steps", [])) for r in sel),
-            "unseen_steps": sum(len(r.metrics.get("mask_unseen_steps", [])) for r in sel),
-            "stage2_steps": sum(len(r.metrics.get("mask_sizes_stage2", [])) for r in sel),
-            "floor_scored": sum(len(r.metrics.get("floor_scored", [])) for r in sel),
+            "empty_steps": sum(len(r.metrics.mask_empty_steps or []) for r in sel),
+            "unseen_steps": sum(len(r.metrics.mask_unseen_steps or []) for r in sel),
+            "stage2_steps": sum(len(r.metrics.mask_sizes_stage2 or []) for r in sel),
+            "floor_scored": sum(len(r.metrics.floor_scored or []) for r in sel),
             "per_view": _per_view(sel),
         })
     return rows
@@ -341,7 +345,7 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
 
 def _per_view(runs: Sequence[ReportRun]) -> list[float] | None:
     """The mean over ``runs`` of the W2 mean after each step (None when their step counts differ)."""
-    steps = [[as_float(x) for x in r.metrics.get("w2_mean_per_step", [])] for r in runs]
+    steps = [[as_float(x) for x in (r.metrics.w2_mean_per_step or [])] for r in runs]
     if not steps or len({len(x) for x in steps}) != 1 or not steps[0]:
         return None
     return np.mean(np.asarray(steps, np.float64), axis=0).tolist()

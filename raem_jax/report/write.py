@@ -33,10 +33,6 @@ __all__ = ["write_report"]
 
 
 # ------------------------------------------------------------------------------------ writing
-def _fmt(x, digits=4) -> str:
-    return ABSENT if x is None else f"{x:.{digits}f}"
-
-
 def _cell(s: dict) -> str:
     if not s["n"]:
         return ABSENT
@@ -166,38 +162,55 @@ def _safe(name: str) -> str:
 def write_report(dirs: Sequence, out_dir=None) -> Path:
     """Write Tables I and II (CSV, Markdown), the plots and ``report.md`` for the runs under ``dirs``.
 
-    Arguments:
-        dirs: sweep or run directories (:func:`collect_runs`).
-        out_dir: where to write (default: ``report/`` in the first of ``dirs``).
+    **Arguments:**
 
-    Returns:
-        The path of ``report.md``. Files: ``table1.csv``, ``table1.md``, ``table2.csv``,
-        ``table2.md``, ``runs.csv`` (every run with its status), ``w2_table1.png``,
-        ``w2_table2.png``, ``risk_<scene>.png``, ``w2_views.png`` and ``environment/<run>.png`` (a
-        copy of the first seed's masked-environment plot per scene and column). Raises ``ValueError`` for a
-        directory that holds no run; a failed run is listed, never an error.
+    - ``dirs``: sweep or run directories (:func:`collect_runs`).
+    - ``out_dir``: where to write (default: ``report/`` in the first of ``dirs``).
+
+    **Returns:** The path of ``report.md``. Files: ``table1.csv``, ``table1.md``, ``table2.csv``,
+    ``table2.md``, ``runs.csv`` (every run with its status), ``w2_table1.png``,
+    ``w2_table2.png``, ``risk_<scene>.png``, ``w2_views.png`` and ``environment/<run>.png`` (a
+    copy of the first seed's masked-environment plot per scene and column). Raises ``ValueError`` for a
+    directory that holds no run; a failed run is listed, never an error.
     """
     if not dirs:
         raise ValueError("report: give at least one directory")
     runs = collect_runs(dirs)
     out = Path(out_dir) if out_dir is not None else Path(dirs[0]) / "report"
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a directory")
+        raise ValueError(f"report output {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     ok, notes = usable_runs(runs)
     scenes = scenes_of(ok)
+    tables = _write_tables(out, runs)
+    plots = _write_plots(out, ok, scenes)
+    md = _markdown(dirs, runs, ok, notes, scenes, tables, plots)
+    md += _environment_md(out, ok)
+    md += _left_out_md(out, runs)
+    report = out / "report.md"
+    _write_text(report, "\n".join(md) + "\n")
+    return report
+
+
+def _write_tables(out: Path, runs) -> dict:
+    """Write ``table1``/``table2`` (CSV, Markdown) and ``runs.csv``; returns the Markdown tables and the stage-2 rows."""
     t1, t2, s2 = table1(runs), table2(runs), stage2_table(runs)
+    ok, _ = usable_runs(runs)
     _write_text(out / "table1.csv", _table1_csv(t1))
     _write_text(out / "table2.csv", _table2_csv(t2))
     t1_md = "\n\n".join(f"**{m}**\n\n{_table1_md(t1, m)}" for m in METRICS)
-    t2_md = _table2_md(t2, scenes)
+    t2_md = _table2_md(t2, scenes_of(ok))
     _write_text(out / "table1.md", t1_md + "\n")
     _write_text(out / "table2.md", t2_md + "\n")
     _write_text(out / "runs.csv", _csv(("run", "status", "scene", "column", "seed", "w2_mean", "w2_joint", "error"), [
         [os.path.relpath(r.path, out), r.status, r.scene, r.column, r.seed,
-         as_float(r.metrics["w2_mean"]) if r.metrics else None, as_float(r.metrics["w2_joint"]) if r.metrics else None, r.error]
-        for r in runs]))
+         as_float(r.metrics.w2_mean) if r.metrics else None, as_float(r.metrics.w2_joint) if r.metrics else None, r.error]
+        for r in runs]))  # fmt: skip
+    return {"table1": t1_md, "table2": t2_md, "stage2": s2}
 
+
+def _write_plots(out: Path, ok, scenes) -> list[tuple[str, str]]:
+    """Draw the report's plots; returns (title, file) of each."""
     t1_cols = [c for c in (FLOOR, *(x for b, p in PAIRS for x in (b, raem_column(ok, p)))) if any(r.column == c for r in ok)]
     t2_cols = [c for c in table2_columns(ok) if any(r.column == c for r in ok)]
     plots = []
@@ -214,7 +227,11 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         for s in scenes:
             plot_risk(out / f"risk_{_safe(s)}.png", ok, s, all_cols)
             plots.append((f"risk along the path against the true clearance: {s}", f"risk_{_safe(s)}.png"))
+    return plots
 
+
+def _markdown(dirs, runs, ok, notes, scenes, tables: dict, plots) -> list[str]:
+    """``report.md`` up to its plots: inputs, warnings, Table I, stage 2, Table II, the plots."""
     protocols = set()
     for r in ok:
         doc = tomllib.loads(r.config_text)
@@ -240,7 +257,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         "",
         "## Table I: W2 of the robot's risk, FisherRF and ray entropy against RaEM",
         "",
-        t1_md,
+        tables["table1"],
         "",
         "CSV: [table1.csv](table1.csv).",
         "",
@@ -253,11 +270,11 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         "empty or no candidate saw it. Floor splats scored: final waypoints whose AV@R-closest Gaussian lies within 0.15 m "
         "of the floor and over 0.2 m from every obstacle.",
         "",
-        _stage2_md(s2),
+        _stage2_md(tables["stage2"]),
         "",
         "W2 mean after each step (step 0: the initial view), averaged over every scene and seed of the column:",
         "",
-        _per_view_md(s2),
+        _per_view_md(tables["stage2"]),
         "",
         "## Table II: radius rules (RaEM-FisherRF stage 2)",
         "",
@@ -265,7 +282,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         f"Paired: each column against {TABLE2_REFERENCE} (the paper's radius) on the same scene and seed (one shared stage 1), "
         "Δ = column − RaEM (positive: RaEM lower), every scene pooled.",
         "",
-        t2_md,
+        tables["table2"],
         "",
         "CSV: [table2.csv](table2.csv) (W2 joint too).",
         "",
@@ -274,7 +291,12 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     ]
     for title, f in plots:
         md += [f"### {title}", "", f"![{title}]({f})", ""]
-    md += ["## The masked environment from above (per run, first seed)", ""]
+    return md
+
+
+def _environment_md(out: Path, ok) -> list[str]:
+    """Copy each scene and column's first masked-environment plot into the report; its Markdown list."""
+    md = ["## The masked environment from above (per run, first seed)", ""]
     env = {}
     for r in ok:
         env.setdefault((r.scene, r.column), r)
@@ -287,13 +309,17 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
             md.append(f"- [{scene}, {column}, seed {r.seed}]({copy.as_posix()})")
         else:
             md.append(f"- {scene}, {column}: no plot (plots = false)")
-    md += ["", "## Runs left out", ""]
+    return md
+
+
+def _left_out_md(out: Path, runs) -> list[str]:
+    """The runs the tables leave out (failed, unfinished, non-finite), with why."""
+    bad = [r for r in runs if r.status != "ok"]
+    md = ["", "## Runs left out", ""]
     if bad:
         for r in bad:
             md.append(f"- `{os.path.relpath(r.path, out)}`: {r.status}" + (f": {r.error}" if r.error else ""))
     else:
         md.append("None.")
     md += ["", "Every run with its status: [runs.csv](runs.csv)."]
-    report = out / "report.md"
-    _write_text(report, "\n".join(md) + "\n")
-    return report
+    return md
