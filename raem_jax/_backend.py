@@ -10,7 +10,8 @@ fast path                  what it does                        plain version
 :func:`sort_keys`          NumPy sort in a host callback       ``jnp.sort`` (non-CPU)
                            on the CPU backend (its own
                            primitive, :data:`host_sort_p`)
-:func:`spatial_argsort`    NumPy argsort when eager on CPU     ``jnp.argsort``
+:func:`spatial_argsort`    NumPy sort of (code, position)      ``jnp.argsort``
+                           keys when eager on CPU
 :func:`run_chunks`         host threads, ``workers`` at once   one call after the other
 :func:`rounding_zero`      a runtime 0 that pins rounding      the constant 0
 =========================  ==================================  ===========================
@@ -92,8 +93,20 @@ def spatial_argsort(codes):
     Callers use the order only for speed (risk's pruned search), never for the result.
     """
     if not is_traced(codes) and jax.default_backend() == "cpu":
-        return jnp.asarray(np.argsort(np.asarray(codes)).astype(np.int32))
+        return jax.device_put(_numpy_argsort(np.asarray(codes)))
     return spatial_argsort_plain(codes)
+
+
+def _numpy_argsort(codes: np.ndarray) -> np.ndarray:
+    """The stable argsort (int32) of 32-bit ``codes``, as one NumPy sort of 64-bit (code, position) keys.
+
+    NumPy sorts plain integers with its vectorized sort, several times faster than its argsort;
+    the position in the low 32 bits breaks ties by index, as ``jnp.argsort`` does.
+    """
+    key = codes.astype(np.uint64) << np.uint64(32)
+    key |= np.arange(codes.shape[0], dtype=np.uint32)
+    key.sort()
+    return key.astype(np.uint32).view(np.int32)
 
 
 # ---------------------------------------------------------------------------------- concurrency

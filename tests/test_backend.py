@@ -20,6 +20,12 @@ def test_spatial_argsort_equals_the_plain_argsort():
     np.testing.assert_array_equal(jax.jit(_backend.spatial_argsort)(codes), _backend.spatial_argsort_plain(codes))
 
 
+def test_spatial_argsort_breaks_ties_by_index_as_the_plain_argsort():
+    codes = jnp.asarray(np.random.default_rng(6).integers(0, 40, 5000).astype(np.uint32))  # many ties
+    np.testing.assert_array_equal(_backend.spatial_argsort(codes), _backend.spatial_argsort_plain(codes))
+    np.testing.assert_array_equal(_backend.spatial_argsort(codes), np.argsort(np.asarray(codes), kind="stable"))
+
+
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_run_chunks_equals_one_after_the_other(workers):
     call = lambda k: jnp.arange(4.0) * k  # noqa: E731

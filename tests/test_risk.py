@@ -623,3 +623,42 @@ def test_obstacle_mask_leaves_floor_labelled_gaussians_out_whatever_their_height
     height_only = np.asarray(risk.obstacle_mask(unlabelled, 0.0))
     assert (height_only & np.asarray(g.floor_bool)).sum() > 40  # the labels are what leaves those out
     np.testing.assert_array_equal(np.asarray(risk.obstacle_mask(means, 0.0)), z > 0.05)  # bare means: height alone
+
+
+def test_concrete_range_checks_agree_with_the_entrywise_ones():
+    """The checks on concrete arrays decide from the minimum and maximum: the same verdict as every entry's."""
+    from raem_jax.risk import validate
+
+    checks = [
+        (validate.check_finite, lambda a: ~np.isfinite(a)),
+        (validate.check_no_nan, lambda a: np.isnan(a) | (a == -np.inf)),
+        (validate.check_sigma, lambda a: ~np.isfinite(a) | (a < 0)),
+        (lambda fn, name, a: validate.check_mask(fn, name, a, a.shape[0]), lambda a: np.isnan(a)),
+        (lambda fn, name, a: validate.opacity_filter(fn, True, a, 0.0, a.shape[0], a.dtype), lambda a: ~((a >= 0) & (a <= 1))),
+    ]
+    rng = np.random.default_rng(12)
+    arrays = [np.zeros(0), np.array([-0.0, 0.0]), np.arange(5), np.array([True, False]), rng.uniform(0, 1, 9).astype(np.float32)]
+    for v in (np.nan, np.inf, -np.inf, -1.0, 2.0, -0.0):
+        for where in (0, 4, 8):
+            x = rng.uniform(0, 1, 9)
+            x[where] = v
+            arrays += [x, x.astype(np.float32)]
+    for check, bad in checks:
+        for a in arrays:
+            if a.dtype == bool and check is checks[3][0]:
+                continue  # a boolean mask is never checked for NaN
+            if np.any(bad(a)):
+                with pytest.raises(ValueError, match="^f: (x|opacities) "):
+                    check("f", "x", a)
+            else:
+                check("f", "x", a)
+
+
+def test_morton_codes_of_all_valid_centers_take_the_plain_bounds():
+    from raem_jax.risk import search
+
+    m = jnp.asarray(np.random.default_rng(13).normal(size=(500, 3)).astype(np.float32))
+    valid = jnp.ones(500, bool)
+    plain = search._morton_codes(m, valid, all_valid=True)
+    np.testing.assert_array_equal(plain, search._morton_codes(m, valid))
+    np.testing.assert_array_equal(search.spatial_order(m, valid), jnp.argsort(plain).astype(jnp.int32))

@@ -25,7 +25,7 @@ from jax import lax
 from jaxtyping import Array, Int
 
 from .._backend import rounding_zero, spatial_argsort
-from .._checks import pow2_ceil, pow2_floor
+from .._checks import is_traced, pow2_ceil, pow2_floor
 from .stats import kappa_of, pair_avar
 
 __all__ = ["path_risk_jit", "plan", "row_chunks", "spatial_order"]
@@ -66,12 +66,19 @@ def _spread_bits(x):
     return x
 
 
-@jax.jit
-def _morton_codes(m, valid):
-    """30-bit Morton codes of the centers on a 1024^3 grid over their bounding box; invalid last."""
-    big = jnp.asarray(jnp.inf, m.dtype)
-    lo = jnp.min(jnp.where(valid[:, None], m, big), axis=0)
-    hi = jnp.max(jnp.where(valid[:, None], m, -big), axis=0)
+@partial(jax.jit, static_argnames=("all_valid",))
+def _morton_codes(m, valid, *, all_valid: bool = False):
+    """30-bit Morton codes of the centers on a 1024^3 grid over their bounding box; invalid last.
+
+    ``all_valid``: every center is valid, so the bounding box takes plain reductions (cheaper than
+    masked ones on XLA's CPU backend); the codes are the same.
+    """
+    if all_valid:
+        lo, hi = jnp.min(m, axis=0), jnp.max(m, axis=0)
+    else:
+        big = jnp.asarray(jnp.inf, m.dtype)
+        lo = jnp.min(jnp.where(valid[:, None], m, big), axis=0)
+        hi = jnp.max(jnp.where(valid[:, None], m, -big), axis=0)
     lo = jnp.where(jnp.isfinite(lo), lo, jnp.zeros_like(lo))
     ext = jnp.max(jnp.where(jnp.isfinite(hi), hi - lo, jnp.zeros_like(hi)))
     ext = jnp.where(ext > 0, ext, jnp.ones_like(ext))
@@ -82,7 +89,8 @@ def _morton_codes(m, valid):
 
 def spatial_order(m, valid) -> Int[Array, " n"]:
     """Permutation into Morton order (:func:`raem_jax._backend.spatial_argsort`)."""
-    return spatial_argsort(_morton_codes(m, valid))
+    all_valid = not is_traced(valid) and bool(jnp.all(valid))
+    return spatial_argsort(_morton_codes(m, valid, all_valid=all_valid))
 
 
 def _brute_force(q, m, params, valid, kap, zero, *, aniso: bool, k_chunk: int, n_chunk: int):
@@ -130,19 +138,15 @@ def _pruned(q, m, params, valid, kap, zero, order, *, aniso: bool, block: int, c
         radius = kap * jnp.sqrt(jnp.maximum(gersh, lmax)) * (1 + 32 * u)
     else:
         radius = params[0]  # kappa * sigma, exactly as subtracted in _pair_avar
-    idx = jnp.where(valid, jnp.arange(n, dtype=jnp.int32), _SENTINEL)[order]
-    cols = [c[order] for c in (m[:, 0], m[:, 1], m[:, 2], *params)]
-    radius = radius[order]
-    if pad:
-        cols = [jnp.concatenate([c, jnp.zeros((pad,), dt)]) for c in cols]
-        radius = jnp.concatenate([radius, jnp.zeros((pad,), dt)])
-        idx = jnp.concatenate([idx, jnp.full((pad,), _SENTINEL, jnp.int32)])
-    cols = [c.reshape(nb, block) for c in cols]
-    idx = idx.reshape(nb, block)
+    # The padding slots of the last block repeat Gaussian 0 and are marked empty (index _SENTINEL).
+    slot = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)]) if pad else order
+    idx = jnp.where(valid[slot] & (jnp.arange(nb * block) < n), slot, _SENTINEL).reshape(nb, block)
+    cols = [c[slot].reshape(nb, block) for c in (m[:, 0], m[:, 1], m[:, 2], *params)]
+    radius = radius[slot].reshape(nb, block) if aniso else cols[3]
     ok = idx != _SENTINEL
     lo = [jnp.min(jnp.where(ok, c, inf), axis=1) for c in cols[:3]]
     hi = [jnp.max(jnp.where(ok, c, -inf), axis=1) for c in cols[:3]]
-    rmax = jnp.max(jnp.where(ok, radius.reshape(nb, block), 0), axis=1)
+    rmax = jnp.max(jnp.where(ok, radius, 0), axis=1)
     empty = ~jnp.any(ok, axis=1)
 
     def per_chunk(p):

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .._checks import is_traced
+from .._checks import device_array, is_traced
 
 __all__ = [
     "as_dtype",
@@ -31,16 +31,24 @@ __all__ = [
 ]
 
 
-def check_values(fn: str, name: str, x, bad, problem: str):
+def check_values(fn: str, name: str, x, bad, problem: str, *, range_ok=None):
     """Validate the raw input ``x``: ``bad(xp, a)`` flags bad entries (xp is numpy or jax.numpy).
 
     Concrete inputs are checked in NumPy, before any tracing, and raise ``ValueError``; traced
-    inputs (inside a caller's jit) get an ``equinox.error_if`` runtime check.
+    inputs (inside a caller's jit) get an ``equinox.error_if`` runtime check. ``range_ok(lo, hi)``,
+    when given, decides a concrete non-empty array from its minimum and maximum alone (NaN when it
+    holds a NaN: NumPy's reductions propagate it), in place of ``bad`` on every entry; it must
+    accept exactly the arrays ``bad`` accepts.
     """
     msg = f"{fn}: {name} {problem}"
     if is_traced(x):
         return eqx.error_if(x, jnp.any(bad(jnp, x)), msg)
-    if np.any(bad(np, np.asarray(x))):
+    a = np.asarray(x)
+    if range_ok is not None:
+        failed = a.size > 0 and not range_ok(a.min(), a.max())
+    else:
+        failed = np.any(bad(np, a))
+    if failed:
         raise ValueError(msg)
     return x
 
@@ -65,18 +73,25 @@ def real_array(fn: str, name: str, x):
     return x
 
 
+def _finite_range(lo, hi) -> bool:
+    return bool(np.isfinite(lo) & np.isfinite(hi))
+
+
 def check_finite(fn, name, x):
-    return check_values(fn, name, real_array(fn, name, x), lambda xp, a: ~xp.isfinite(a), "contains NaN or inf")
+    return check_values(fn, name, real_array(fn, name, x), lambda xp, a: ~xp.isfinite(a), "contains NaN or inf", range_ok=_finite_range)
 
 
 def check_no_nan(fn, name, x):
     """A distance-like array: NaN and -inf are errors, +inf (no obstacle) is allowed."""
-    return check_values(fn, name, real_array(fn, name, x), lambda xp, a: xp.isnan(a) | (a == -xp.inf), "contains NaN or -inf")
+    return check_values(
+        fn, name, real_array(fn, name, x), lambda xp, a: xp.isnan(a) | (a == -xp.inf), "contains NaN or -inf",
+        range_ok=lambda lo, hi: bool((lo > -np.inf) & ~np.isnan(hi)),
+    )  # fmt: skip
 
 
 def check_sigma(fn, name, x):
     x = check_finite(fn, name, x)
-    return check_values(fn, name, x, lambda xp, a: a < 0, "must be non-negative (a standard deviation)")
+    return check_values(fn, name, x, lambda xp, a: a < 0, "must be non-negative (a standard deviation)", range_ok=lambda lo, hi: bool(lo >= 0))
 
 
 def check_eps(fn, eps):
@@ -106,11 +121,14 @@ def check_mask(fn: str, name: str, mask, n: int):
     if m.shape != (n,):
         raise ValueError(f"{fn}: {name} must have shape ({n},) (one entry per Gaussian), got {tuple(m.shape)}")
     if m.dtype != bool:
-        m = check_values(fn, name, m, lambda xp, a: xp.isnan(a), "contains NaN")
+        m = check_values(fn, name, m, lambda xp, a: xp.isnan(a), "contains NaN", range_ok=lambda lo, hi: not bool(np.isnan(lo) | np.isnan(hi)))
     return jnp.asarray(m) != 0
 
 
 def as_dtype(x, dtype) -> Array:
+    """``x`` as a JAX array of ``dtype``; a NumPy array already of that dtype is only transferred."""
+    if isinstance(x, np.ndarray) and x.dtype == dtype:
+        return device_array(x)
     return jnp.asarray(x).astype(dtype)
 
 
@@ -124,6 +142,9 @@ def opacity_filter(fn, valid, opacities, min_opacity, n, dt):
     op = real_array(fn, "opacities", opacities)
     if op.shape != (n,):
         raise ValueError(f"{fn}: opacities must have shape ({n},), got {tuple(op.shape)}")
-    op = check_values(fn, "opacities", op, lambda xp, a: ~((a >= 0) & (a <= 1)), "must lie in [0, 1] (and not be NaN)")
+    op = check_values(
+        fn, "opacities", op, lambda xp, a: ~((a >= 0) & (a <= 1)), "must lie in [0, 1] (and not be NaN)",
+        range_ok=lambda lo, hi: bool((lo >= 0) & (hi <= 1)),
+    )  # fmt: skip
     return valid & (as_dtype(op, dt) >= as_dtype(mo, dt))
 
