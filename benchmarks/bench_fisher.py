@@ -26,7 +26,7 @@ from common import surface_map, synthetic_volume  # the renderer benchmark's sce
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.candidates import sample_candidate_cameras
-from raem_jax.render import pair_capacity, render
+from raem_jax.rendering import pair_capacity, render
 from raem_jax.scenes import procedural
 
 

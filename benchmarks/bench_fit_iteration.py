@@ -6,7 +6,7 @@ On a map unprojected from ``--views`` views of the ``default`` scene (no fitting
 seconds), with the pair table the mapper would size for them:
 
 1. the forward render and the value and gradient of one view's color + 0.5 depth L1 loss for every
-   reverse-pass unroll in ``--unrolls`` (``render.VJP_CHUNK``, set before each compile; every variant
+   reverse-pass unroll in ``--unrolls`` (``rendering.VJP_CHUNK``, set before each compile; every variant
    compiled ahead of time, then timed alternating, best of ``--repeats``), with the gradient's
    largest difference from the first unroll's;
 2. the value and gradient of a 4-view window: one program mapping the stacked views (``lax.map``,
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import time
 
 import jax
@@ -28,12 +27,12 @@ import numpy as np
 
 from bench_mapping import capture
 from common import machine
+from raem_jax import rendering as render_module
 from raem_jax.camera import stack_cameras
-from raem_jax.mapping import Mapper, MappingConfig, fitting, view_terms
-from raem_jax.render import pair_capacity
+from raem_jax.mapping import Mapper, MappingConfig, view_terms
+from raem_jax.mapping import _fitting as fitting
+from raem_jax.rendering import pair_capacity
 from raem_jax.scenes import procedural
-
-render_module = importlib.import_module("raem_jax.render")  # the package, not the function of that name
 
 
 def alternate(fns: dict, repeats: int) -> dict:

@@ -4,7 +4,7 @@
 
 First, on a map unprojected from ``--views`` views of the ``default`` scene (no fitting), the
 value and gradient of a 4-view L1 loss composited with the silhouette (as ``render`` does) and
-without it (as ``render.render_rgbd`` does), best of ``--repeats`` alternating, and whether both
+without it (as ``rendering.render_rgbd`` does), best of ``--repeats`` alternating, and whether both
 agree bitwise. Then (``--profile-views 0`` skips it) a :class:`~raem_jax.mapping.Mapper` fits
 ``--profile-views`` views with the default config and prints each view's wall time, Gaussians,
 capacity and pair table, and its seconds of XLA compiling (``jax.monitoring`` events).
@@ -25,7 +25,7 @@ from jax import monitoring
 from bench_mapping import capture
 from common import machine
 from raem_jax.mapping import Mapper, MappingConfig, View
-from raem_jax.render import bin_tiles, composite, pair_capacity, project
+from raem_jax.rendering import bin_tiles, composite, pair_capacity, project
 from raem_jax.scenes import procedural
 
 

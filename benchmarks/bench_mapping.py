@@ -35,13 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import machine, peak_rss_mb
-from raem_jax import metrics, risk, sample_candidate_cameras
+from raem_jax import load_config, metrics, risk, sample_candidate_cameras
 from raem_jax.camera import stack_cameras, unstack_cameras
-from raem_jax.config import load_config
 from raem_jax.frames import Frame
 from raem_jax.groundtruth import RGBDRenderer, surface_distance
-from raem_jax.mapping import Mapper, MappingConfig, fitting, surface_points, surface_sampling, view_quality
-from raem_jax.render import pair_capacity, render
+from raem_jax.mapping import Mapper, MappingConfig, surface_points, surface_sampling, view_quality
+from raem_jax.mapping import _fitting as fitting
+from raem_jax.rendering import pair_capacity, render
 from raem_jax.scenes import procedural
 
 

@@ -22,8 +22,9 @@ from bench_fisher import best_time, candidates
 from common import machine, peak_rss_mb, synthetic_volume
 from raem_jax import fisher
 from raem_jax.camera import Camera, stack_cameras
-from raem_jax.fisher import views
-from raem_jax.render import binning, pair_capacity
+from raem_jax.fisher import _views as views
+from raem_jax.rendering import _binning as binning
+from raem_jax.rendering import pair_capacity
 
 
 def pure_callback_sort(keys):

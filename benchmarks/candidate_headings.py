@@ -38,7 +38,7 @@ import trimesh  # noqa: E402
 from raem_jax import scenes  # noqa: E402
 from raem_jax.candidates import content_share, sample_candidate_cameras  # noqa: E402
 from raem_jax.groundtruth import surface_distance  # noqa: E402
-from raem_jax.scenes import geometry  # noqa: E402
+from raem_jax.scenes import _geometry as geometry  # noqa: E402
 
 STAGE_SCENES = ("default", "office", "corridor", "living_room", "kitchen")
 CRITICAL = 0.17  # m: waypoints nearer than this to an obstacle are safety-critical

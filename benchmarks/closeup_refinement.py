@@ -33,7 +33,7 @@ from raem_jax import Frame, look_at, metrics, risk
 from raem_jax.groundtruth import RGBDRenderer, free_space, surface_distance
 from raem_jax.mapping import Mapper, MappingConfig, view_quality
 from raem_jax.scenes import procedural, suite
-from raem_jax.scenes.geometry import first_hits
+from raem_jax.scenes._geometry import first_hits
 
 #: Horizontal directions tried for each camera, degrees from the obstacle point -> waypoint direction.
 ANGLES = (0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75, 90, -90, 110, -110, 130, -130, 150, -150, 180)

@@ -28,8 +28,8 @@ def _draw(ax, apt) -> None:
     from matplotlib.collections import PolyCollection
 
     from raem_jax.groundtruth import surface_distance
-    from raem_jax.scenes import geometry
-    from raem_jax.scenes.furnished import FAR, NEAR
+    from raem_jax.scenes import _geometry as geometry
+    from raem_jax.scenes._furnished import FAR, NEAR
 
     s = apt.scene
     tri = np.asarray(s.mesh.vertices)[np.asarray(s.mesh.faces)]
@@ -73,7 +73,8 @@ def main(argv=None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from raem_jax.scenes import furnished_layout, furnished_suite, furniture
+    from raem_jax.scenes import _furniture as furniture
+    from raem_jax.scenes import furnished_layout, furnished_suite
 
     t = time.perf_counter()
     for m in furniture.catalog():

@@ -9,7 +9,7 @@ with the Debian package (``apt-get install sweethome3d-furniture``)::
 Every model comes from the Blend Swap CC-0 catalog (``BlendSwap-CC-0.sh3f``, a zip of OBJ + MTL +
 JPEG folders, public domain: no attribution needed; the creators are recorded anyway). Each model
 becomes one binary PLY in the OBJ's own frame and units (mostly centimeters, y up, front towards
-+z), so that :func:`raem_jax.scenes.furniture.load_model` reads it through
++z), so that :func:`raem_jax.scenes._furniture.load_model` reads it through
 :func:`raem_jax.scenes.load_scene` with ``up="y"`` and the model's recorded ``scale``: 0.01
 (centimeters to meters) times the catalog's height over the OBJ's height, since a few OBJ files are
 not in centimeters and Sweet Home 3D resizes every model to its catalog size (here uniformly, so

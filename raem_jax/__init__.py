@@ -2,18 +2,19 @@
 
 Modules, in the one-way order in which they import each other (each only imports modules before
 it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
-types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``config``, ``scenes``,
-``ply``, ``render``, ``metrics``, ``groundtruth``, ``candidates``, ``frames``, ``fisher``, ``mapping``,
-``policies``, ``experiment``, ``report``, ``sweep``, ``cli``. Data flows scenes -> ground truth -> mapping -> risk / Fisher ->
-policies -> experiment.
+types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``_toml`` (the strict TOML
+config loader), ``scenes``, ``ply``, ``rendering``, ``metrics``, ``groundtruth``, ``candidates``,
+``frames``, ``fisher``, ``mapping``, ``policies``, ``experiment``, ``report``, ``sweep``, ``cli``. Data
+flows scenes -> ground truth -> mapping -> risk / Fisher -> policies -> experiment.
 
-The stage modules are importable as ``raem_jax.<module>``; the names most used are re-exported
-here. ``raem_jax.render`` is the function; its package is ``raem_jax.render`` in ``sys.modules``
-(``from raem_jax.render import bin_tiles`` works as usual).
+The stage modules are importable as ``raem_jax.<module>``, each with its public names in its
+``__all__``; the names most used are re-exported here. A module whose name starts with ``_`` is
+private. ``raem_jax.render`` is the renderer's function, ``raem_jax.rendering`` its package.
 """
 
-from . import camera, candidates, config, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, report, risk, scenes, sweep
+from . import camera, candidates, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, rendering, report, risk, scenes, sweep
 from ._checks import MissingFileError, checked_jit
+from ._toml import ConfigError, dump_config, load_config, read_toml
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
 from .candidates import sample_candidate_cameras
 from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
@@ -24,7 +25,7 @@ from .mapping import Mapper, MappingConfig, MappingStep, fit_views
 from .metrics import closest_distance, path_w2, w2_normal
 from .ply import load_ply, save_ply
 from .policies import POLICIES, Policy, PolicyConfig, Selection, TrainState, register_policy, select, train_state
-from .render import RenderOutput, pair_capacity, render, render_features
+from .rendering import RenderOutput, pair_capacity, render, render_features
 from .report import ReportRun, collect_runs, write_report
 from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
 from .scenes import Scene, load_scene
@@ -34,7 +35,6 @@ __all__ = [
     # modules
     "camera",
     "candidates",
-    "config",
     "fisher",
     "frames",
     "gaussians",
@@ -43,6 +43,7 @@ __all__ = [
     "mapping",
     "ply",
     "policies",
+    "rendering",
     "report",
     "risk",
     "scenes",
@@ -109,6 +110,11 @@ __all__ = [
     "ReportRun",
     "collect_runs",
     "write_report",
+    # configs
+    "ConfigError",
+    "dump_config",
+    "load_config",
+    "read_toml",
     # errors
     "MissingFileError",
     "SweepError",

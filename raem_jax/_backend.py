@@ -16,7 +16,7 @@ fast path                  what it does                        plain version
 :func:`rounding_zero`      a runtime 0 that pins rounding      the constant 0
 =========================  ==================================  ===========================
 
-The Fisher diagonal's two strips per view (``raem_jax.fisher.views.strips``) is the one fast
+The Fisher diagonal's two strips per view (``raem_jax.fisher._views.strips``) is the one fast
 path that needs a camera, so it lives there, beside its plain whole-view version.
 """
 
@@ -100,8 +100,9 @@ def spatial_argsort(codes):
 def _numpy_argsort(codes: np.ndarray) -> np.ndarray:
     """The stable argsort (int32) of 32-bit ``codes``, as one NumPy sort of 64-bit (code, position) keys.
 
-    NumPy sorts plain integers with its vectorized sort, several times faster than its argsort;
-    the position in the low 32 bits breaks ties by index, as ``jnp.argsort`` does.
+    NumPy sorts plain integers with its vectorized sort, in place of an argsort (the timings:
+    ``docs/benchmarks.md``, "Risk"); the position in the low 32 bits breaks ties by index, as
+    ``jnp.argsort`` does.
     """
     key = codes.astype(np.uint64) << np.uint64(32)
     key |= np.arange(codes.shape[0], dtype=np.uint32)

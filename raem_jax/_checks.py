@@ -1,6 +1,7 @@
 """The few helpers every stage shares: tracer tests, float leaves, power-of-two buckets, argument
 checks, the package's error types and the array-like annotations several modules share. Imports
-nothing from the package, so every module may use it.
+nothing from the package when it loads (:func:`check_gaussians` reads the class when called), so
+every module may use it.
 
 Errors a user meets are one line naming the entry point and the argument; the types here are the
 ones shared across modules (a missing file is :class:`MissingFileError` whether it is a mesh, a
@@ -12,7 +13,6 @@ from __future__ import annotations
 import functools
 import math
 import os
-import re
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -33,10 +33,13 @@ __all__ = [
     "Spread",
     "Waypoints",
     "atomic_write",
+    "check_gaussians",
     "check_number",
     "check_positive_int",
     "checked_jit",
     "device_array",
+    "error_if",
+    "failed_check",
     "float_leaf",
     "is_traced",
     "pow2_ceil",
@@ -72,7 +75,32 @@ def is_traced(*trees) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
 
 
-_CHECK_MESSAGE = re.compile(r"EquinoxRuntimeError: (.+)")
+#: The messages of the package's run-time checks (:func:`error_if`), which :func:`checked_jit` raises.
+_RUNTIME_MESSAGES: set[str] = set()
+
+
+def error_if(x, pred, msg: str):
+    """``equinox.error_if(x, pred, msg)``, its message recorded so that :func:`checked_jit` raises it.
+
+    The run-time argument checks of the package go through here (a NaN in traced waypoints, a traced
+    ``eps`` outside (0, 1)); ``msg`` is the one-line message of the eager check.
+    """
+    _RUNTIME_MESSAGES.add(msg)
+    return eqx.error_if(x, pred, msg)
+
+
+def failed_check(error: BaseException) -> str | None:
+    """The message of the package's run-time check that ``error`` reports, or None for any other error.
+
+    Equinox raises a failed ``error_if`` as an ``equinox.EquinoxRuntimeError`` whose text holds the
+    check's message among lines of its own (no attribute carries the message alone). The message is
+    found by looking for the recorded ones in that text (the longest that occurs: one message may
+    contain another), so nothing depends on how equinox lays the text out, only on the message
+    being in it (``tests/test_errors.py`` checks that it is).
+    """
+    text = str(error)
+    found = [m for m in _RUNTIME_MESSAGES if m in text]
+    return max(found, key=len) if found else None
 
 
 def checked_jit(fn: Callable, **jit_kwargs) -> Callable:
@@ -92,7 +120,8 @@ def checked_jit(fn: Callable, **jit_kwargs) -> Callable:
     - ``jit_kwargs``: passed to ``equinox.filter_jit`` (``donate``, ...).
 
     **Returns:** the compiled function. It waits for its result, so that a failed check raises at
-    the call (a ``ValueError``; any other error unchanged).
+    the call (a ``ValueError``; any other error unchanged, among them an ``equinox.error_if`` of
+    the caller's own).
     """
     compiled = eqx.filter_jit(fn, **jit_kwargs)
 
@@ -101,10 +130,10 @@ def checked_jit(fn: Callable, **jit_kwargs) -> Callable:
         try:
             return jax.block_until_ready(compiled(*args, **kwargs))
         except eqx.EquinoxRuntimeError as e:
-            found = _CHECK_MESSAGE.search(str(e))
-            if found is None:
+            message = failed_check(e)
+            if message is None:
                 raise
-            raise ValueError(found.group(1).strip()) from None
+            raise ValueError(message) from None
 
     return call
 
@@ -145,6 +174,14 @@ def check_positive_int(fn: str, name: str, value, *, minimum: int = 1, allow_non
         what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
         raise ValueError(f"{fn}: {name} must be {what}{' or None' if allow_none else ''}, got {value!r}")
     return int(value)
+
+
+def check_gaussians(fn: str, x) -> None:
+    """A ``TypeError`` naming ``fn`` unless ``x`` is a :class:`~raem_jax.gaussians.Gaussians` (a map)."""
+    from .gaussians import Gaussians  # at call time: gaussians imports this module
+
+    if not isinstance(x, Gaussians):
+        raise TypeError(f"{fn}: expected Gaussians, got {type(x).__name__}")
 
 
 def check_number(fn: str, name: str, value, *, lo=None, hi=None, lo_open=False, hi_open=False) -> float:

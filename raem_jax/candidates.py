@@ -25,8 +25,8 @@ from jaxtyping import ArrayLike, Float, Real
 from ._checks import NestedList
 from .camera import Camera, look_at
 from .groundtruth import CAMERA_HEIGHTS, CLEARANCE, free_space, supported
-from .scenes import geometry
-from .scenes.scene import Scene
+from .scenes import Scene
+from .scenes import _geometry as geometry
 
 __all__ = [
     "sample_candidate_cameras",
@@ -145,7 +145,7 @@ def _ray_triangle(tris: np.ndarray, origins: np.ndarray, directions: np.ndarray)
 def _first_hits_within(scene: Scene, origins: np.ndarray, directions: np.ndarray, t_max: float) -> tuple[np.ndarray, np.ndarray]:
     """First hit ``t <= t_max`` along ``origins + t * directions`` on the scene mesh and its face (inf and -1: none).
 
-    :func:`raem_jax.scenes.geometry.first_hits` gives the same hits, but trimesh tests every face
+    :func:`raem_jax.scenes._geometry.first_hits` gives the same hits, but trimesh tests every face
     whose box meets a ray's box, about a thousand per ray in a room. Here all rays walk the cells
     of :func:`_triangle_grid` together, nearest first from where they enter its box (a 3D DDA),
     test only the faces listed in the cell they are in, and stop once they have a hit before the

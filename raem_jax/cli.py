@@ -122,7 +122,7 @@ def _describe(config) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from . import config as _config
+    from . import _toml as _config
     from .experiment import ExperimentConfig, run_experiment
 
     config = _load(args.config, args.set or [])
@@ -284,8 +284,8 @@ def _demo(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------ raem risk
 def _risk(args: argparse.Namespace) -> int:
     from .ply import load_ply
-    from .risk.validate import opacity_filter
-    from .scenes.load import load_path, up_rotation
+    from .risk._validate import opacity_filter
+    from .scenes import load_path, up_rotation
 
     _check_risk_args(args)
     if not (np.isfinite(args.scale) and args.scale > 0):

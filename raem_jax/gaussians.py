@@ -1,4 +1,4 @@
-"""The Gaussian scene (SPEC 3): isotropic 3D Gaussians with a fixed capacity and an active mask.
+"""The Gaussian scene (SPEC 3): 3D Gaussians with a fixed capacity and an active mask.
 
 Arrays have a capacity (a few large buckets: powers of two from :data:`MIN_CAPACITY`) so that
 jit-compiled code is not retraced every time Gaussians are added. ``active`` is a float 0/1 leaf
@@ -7,9 +7,10 @@ stops its gradient, so ``jax.grad`` and optax updates on the whole pytree leave 
 (Adam turns a zero gradient into a zero step). Inactive slots are also stored with a very negative
 opacity logit, so they can never composite even where a consumer forgets the mask.
 
-An optional full covariance (anisotropic scenes imported from other 3DGS tools) is kept as
-``log_scales_xyz`` (N, 3) and ``quats`` (N, 4, w first); ``log_scales`` then holds the mean log
-scale, the isotropic radius the renderer uses.
+A map is isotropic (one log scale per Gaussian, ``log_scales``) or, imported from other 3DGS
+tools, anisotropic: a full covariance kept as ``log_scales_xyz`` (N, 3) and ``quats`` (N, 4, w
+first), with ``log_scales`` the mean log scale, the isotropic radius the renderer uses (the risk
+reads the full covariances, :meth:`Gaussians.covariances`).
 
 An optional ``floor`` label (N,) marks the Gaussians born on the floor (a float 0/1 leaf like
 ``active``, ``None`` for an unlabelled map). The mapper sets it from the surface a Gaussian's
@@ -72,15 +73,11 @@ def _check_finite(name: str, x) -> None:
         raise ValueError(f"Gaussians: {name} contains NaN or inf")
 
 
-class _Count(int):
-    """An ``int`` that also answers a call with itself (``num_active`` was a method)."""
-
-    def __call__(self) -> int:
-        return int(self)
-
-
 class Gaussians(eqx.Module):
-    """Isotropic Gaussians: centers, log std-devs, opacity logits, colors, active mask, optional floor labels."""
+    """3D Gaussians: centers, log std-devs, opacity logits, colors, active mask; optionally a full covariance and floor labels.
+
+    Isotropic unless ``log_scales_xyz`` and ``quats`` are given (then :attr:`is_anisotropic`).
+    """
 
     means: Float[Array, "n 3"] = eqx.field(converter=float_leaf)
     log_scales: Float[Array, " n"] = eqx.field(converter=float_leaf)
@@ -205,12 +202,8 @@ class Gaussians(eqx.Module):
 
     @property
     def num_active(self) -> int:
-        """Number of active Gaussians, a property like :attr:`capacity` (concrete; not under jit).
-
-        The value is an ``int``; calling it (``g.num_active()``, the older method form) returns the
-        same number, so existing callers keep working.
-        """
-        return _Count(len(self._active_slots()))
+        """Number of active Gaussians, a property like :attr:`capacity` (concrete; not under jit)."""
+        return len(self._active_slots())
 
     @property
     def sigmas(self) -> Float[Array, " n"]:

@@ -31,8 +31,8 @@ from jaxtyping import ArrayLike, Bool, Float, Real, UInt8
 
 from ._checks import NestedList
 from .camera import Camera
-from .scenes import geometry
-from .scenes.scene import FLOOR_MARGIN, Scene
+from .scenes import FLOOR_MARGIN, Scene
+from .scenes import _geometry as geometry
 
 __all__ = [
     "RGBDRenderer",

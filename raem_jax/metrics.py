@@ -17,8 +17,8 @@ from jaxtyping import Array, ArrayLike, Float, Real
 from ._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints
 from .gaussians import Gaussians
 from .risk import map_arrays, path_risk
-from .risk.stats import stats_at_index
-from .risk.validate import as_dtype, check_mask, check_no_nan, check_sigma, float_dtype
+from .risk._stats import stats_at_index
+from .risk._validate import as_dtype, check_mask, check_no_nan, check_sigma, float_dtype
 
 __all__ = ["w2_normal", "closest_distance", "path_w2"]
 

@@ -42,7 +42,8 @@ from . import fisher, risk
 from ._checks import Waypoints, check_number, check_positive_int
 from .camera import Camera
 from .gaussians import Gaussians
-from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
+from .rendering import ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
+from .rendering._binning import FINE_TILE
 
 __all__ = [
     "POLICIES",

@@ -66,7 +66,7 @@ import traceback
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-from . import config as _config
+from . import _toml as _config
 from .experiment import ExperimentConfig, load_experiment_config, run_experiment, stage1_key
 from .experiment.rundir import atomic_write_text, dumps
 

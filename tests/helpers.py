@@ -14,7 +14,7 @@ import numpy as np
 
 from raem_jax.camera import Camera
 from raem_jax.gaussians import Gaussians
-from raem_jax.render import ALPHA_MIN
+from raem_jax.rendering import ALPHA_MIN
 
 
 def dense_numpy(g: Gaussians, cam: Camera, subset=None) -> np.ndarray:

@@ -100,7 +100,7 @@ def test_fisher_strips_equal_the_whole_view():
 
     g = Gaussians.create(np.c_[rng.uniform(-1, 1, (40, 2)), rng.uniform(2.5, 3.5, 40)], 0.1, 0.6, rng.uniform(size=(40, 3)))
     cam = fisher.canonical_camera(look_at([0, 0, 0], [0, 0, 1], [0, -1, 0], width=32, height=32), g.dtype)
-    assert fisher.views.strips(cam, 2) is not None
+    assert fisher._views.strips(cam, 2) is not None
     split = fisher.view_fisher_diagonal(g, cam)
     whole = fisher._view_diagonal_jit(g, cam, 0.0, fisher.resolve_pair_capacity("t", g, cam, None), False)
     np.testing.assert_allclose(fisher.pack_parameters(split), whole, rtol=1e-10, atol=1e-12 * float(jnp.max(whole)))

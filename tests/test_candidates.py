@@ -10,7 +10,8 @@ from scipy import stats
 from raem_jax import scenes
 from raem_jax.candidates import _closest_on_polyline, _first_hits_within, content_share, sample_candidate_cameras
 from raem_jax.groundtruth import RGBDRenderer, supported, surface_distance
-from raem_jax.scenes import FLOOR_MARGIN, geometry
+from raem_jax.scenes import FLOOR_MARGIN
+from raem_jax.scenes import _geometry as geometry
 
 
 @pytest.fixture(scope="module")

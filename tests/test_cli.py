@@ -14,7 +14,7 @@ import pytest
 
 from raem_jax import cli, risk
 from raem_jax.experiment import protocol
-from raem_jax.scenes.load import up_rotation
+from raem_jax.scenes import up_rotation
 
 pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
 

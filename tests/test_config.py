@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from raem_jax.config import ConfigError, dump_config, load_config
+from raem_jax import ConfigError, dump_config, load_config
 from raem_jax.policies import PolicyConfig
 
 

@@ -2,13 +2,13 @@
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import raem_jax as rj
-from raem_jax import _checks, metrics, risk
-from raem_jax.config import ConfigError, load_config
+from raem_jax import ConfigError, _checks, load_config, metrics, risk
 from raem_jax.policies import PolicyConfig
 from raem_jax.scenes import load_scene
 
@@ -113,9 +113,9 @@ def test_load_config_of_a_file_name_that_is_not_toml(tmp_path, monkeypatch):
     assert load_config(PolicyConfig, "eps = 0.3").eps == 0.3
 
 
-def test_num_active_is_a_property_that_may_still_be_called():
+def test_num_active_is_a_property():
     g = rj.Gaussians.create(np.zeros((3, 3)), 0.1, capacity=8)
-    assert g.num_active == 3 and g.num_active() == 3 and g.capacity == 8
+    assert g.num_active == 3 and g.capacity == 8
 
 
 def test_under_filter_jit_python_numbers_are_checked_eagerly():
@@ -150,3 +150,22 @@ def test_checked_jit_turns_a_failed_run_time_check_into_the_eager_error():
     _one_line(e)
     with pytest.raises(ZeroDivisionError):  # other errors pass through unchanged
         rj.checked_jit(lambda x: x / 0)(1)
+
+
+def test_equinox_runtime_errors_still_carry_the_check_message():
+    """What checked_jit relies on: equinox's run-time error holds the check's message verbatim
+    (if this fails, equinox changed how it reports error_if, and checked_jit must follow)."""
+    import equinox as eqx
+
+    short, long = "test_errors: x is bad", "test_errors: x is bad, and worse"
+    f = eqx.filter_jit(lambda x, p: _checks.error_if(_checks.error_if(x, p == 1, short), p == 2, long))
+    for flag, want in ((1, short), (2, long)):
+        with pytest.raises(eqx.EquinoxRuntimeError) as e:
+            jax.block_until_ready(f(jnp.ones(3), jnp.asarray(flag)))
+        assert want in str(e.value)
+        assert _checks.failed_check(e.value) == want  # the longest recorded message that occurs
+    with pytest.raises(ValueError, match=r"^test_errors: x is bad, and worse$"):
+        rj.checked_jit(lambda x, p: _checks.error_if(_checks.error_if(x, p == 1, short), p == 2, long))(jnp.ones(3), jnp.asarray(2))
+    # a caller's own equinox check is not one of the package's: it passes through unchanged
+    with pytest.raises(eqx.EquinoxRuntimeError, match="my own check"):
+        rj.checked_jit(lambda x: eqx.error_if(x, x > 0, "my own check"))(jnp.ones(2))

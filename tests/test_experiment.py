@@ -10,8 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from raem_jax import load_ply, metrics, read_frames, risk
-from raem_jax.config import ConfigError, dump_config
+from raem_jax import ConfigError, dump_config, load_ply, metrics, read_frames, risk
 from raem_jax.experiment import (
     ExperimentConfig,
     RunDirError,

@@ -14,7 +14,7 @@ from helpers import dense_render, dense_weights, params_of
 from raem_jax import fisher
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.gaussians import Gaussians
-from raem_jax.render import pair_capacity, project, render
+from raem_jax.rendering import pair_capacity, project, render
 
 
 # ---------------------------------------------------------------------------------- references
@@ -115,7 +115,7 @@ def test_image_jacobian_matches_autodiff_of_the_projection():
     idx = np.arange(g.capacity)
     want = np.asarray(full[idx, :, idx, :]) * np.asarray(proj.valid)[:, None, None]
     got = np.zeros_like(want)
-    for t, row in enumerate(fisher.moments.image_jacobian(cam, proj)):
+    for t, row in enumerate(fisher._moments.image_jacobian(cam, proj)):
         for j, x in row.items():
             got[:, t, j] = x
     assert np.asarray(proj.valid).sum() == 30
@@ -175,7 +175,7 @@ def test_strips_sum_to_the_whole_view(width, height):
     # an even-width view is computed as two concurrent strips; an odd one in one piece
     g = _scene(seed=3)
     cam = _camera(width=width, height=height)
-    assert (fisher.views.strips(fisher.canonical_camera(cam, g.dtype), 2) is None) == bool(width % 2)
+    assert (fisher._views.strips(fisher.canonical_camera(cam, g.dtype), 2) is None) == bool(width % 2)
     h = fisher.view_fisher_diagonal(g, cam, depth_weight=0.5)
     cap = pair_capacity(g, cam)
     whole = fisher._view_diagonal_jit(g, fisher.canonical_camera(cam, g.dtype), 0.5, cap, True)

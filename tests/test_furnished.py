@@ -17,8 +17,9 @@ import trimesh
 
 from raem_jax import look_at, scenes
 from raem_jax.groundtruth import RGBDRenderer, free_space, supported, surface_distance
-from raem_jax.scenes import furniture, geometry
-from raem_jax.scenes.furnished import DOOR_HEIGHT, DOOR_KEEP, DOOR_WIDTH, FAR, GAP, MIN_CLEARANCE, NEAR, WALL_GAP, WALL_THICKNESS
+from raem_jax.scenes import _furniture as furniture
+from raem_jax.scenes import _geometry as geometry
+from raem_jax.scenes._furnished import DOOR_HEIGHT, DOOR_KEEP, DOOR_WIDTH, FAR, GAP, MIN_CLEARANCE, NEAR, WALL_GAP, WALL_THICKNESS
 
 FAST = ("apartment_0", "apartment_2")
 ALL = tuple(scenes.furnished_suite())

@@ -11,7 +11,7 @@ from raem_jax import scenes
 from raem_jax.camera import Camera, look_at, unstack_cameras
 from raem_jax.candidates import sample_candidate_cameras
 from raem_jax.groundtruth import RGBDRenderer, free_space, supported, surface_distance
-from raem_jax.scenes import geometry
+from raem_jax.scenes import _geometry as geometry
 
 MESHES = Path(__file__).resolve().parents[1] / ".." / "shared" / "meshes"
 needs_meshes = pytest.mark.skipif(not MESHES.is_dir(), reason=f"real meshes not found at {MESHES}")

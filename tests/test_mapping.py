@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 from jax import monitoring
 
-from raem_jax import Frame, Gaussians, look_at, render, render_features
+from raem_jax import ConfigError, Frame, Gaussians, load_config, look_at, render, render_features
 from raem_jax.camera import stack_cameras
-from raem_jax.config import ConfigError, load_config
 from raem_jax.mapping import (
     Mapper,
     MappingConfig,
@@ -20,7 +19,6 @@ from raem_jax.mapping import (
     densify_mask,
     fit,
     fit_views,
-    fitting,
     surface_normals,
     surface_points,
     surface_sampling,
@@ -30,7 +28,8 @@ from raem_jax.mapping import (
     window_value_and_grad,
     window_views,
 )
-from raem_jax.render import pair_capacity
+from raem_jax.mapping import _fitting as fitting
+from raem_jax.rendering import pair_capacity
 
 # ----------------------------------------------------------------------------- fixtures
 
@@ -359,7 +358,7 @@ def test_one_compile_per_capacity_bucket(monkeypatch):
 
     monkeypatch.setattr(fitting, "view_terms", counting)
     densify_renders = []
-    mapper_module = importlib.import_module("raem_jax.mapping.mapper")
+    mapper_module = importlib.import_module("raem_jax.mapping._mapper")
 
     def recording_render(g, camera, **kw):
         densify_renders.append((g.capacity, kw.get("pair_capacity")))
@@ -496,7 +495,7 @@ def test_config_from_toml_is_strict():
 def test_densify_cap_and_refinement_settings():
     """The defaults (cap 0.1 m, refinement on), the TOML spelling of SplaTAM's plain uncapped rule, and
     the one-line errors naming the key."""
-    from raem_jax.config import dump_config
+    from raem_jax import dump_config
 
     defaults = MappingConfig()
     assert (defaults.depth_error_cap, defaults.densify_cap, defaults.refine, defaults.refine_factor) == (0.1, 0.1, "supersede", 2.0)
@@ -697,7 +696,7 @@ def grazing_frames():
 
 def _ray_floor(scene, camera):
     """Independent reference: whether each pixel's center ray first hits one of the mesh's floor faces."""
-    from raem_jax.scenes.geometry import first_hits
+    from raem_jax.scenes._geometry import first_hits
 
     origins, dirs = (np.asarray(x, np.float64).reshape(-1, 3) for x in camera.pixel_rays(normalize=False))
     _, face = first_hits(scene.mesh, origins, dirs)

@@ -8,7 +8,8 @@ import pytest
 
 from helpers import dense_image, dense_numpy
 from raem_jax import Camera, Gaussians, look_at, stack_cameras
-from raem_jax.render import (
+from raem_jax._backend import sort_keys
+from raem_jax.rendering import (
     ALPHA_MIN,
     RenderOutput,
     bin_tiles,
@@ -18,7 +19,6 @@ from raem_jax.render import (
     render,
     render_features,
     render_rgbd,
-    sort_keys,
 )
 
 
@@ -387,8 +387,8 @@ def test_gradient_ignores_inactive_and_keeps_mask():
 
 
 def test_nan_means_are_an_error_not_a_black_image():
-    """NaN means in active slots: an error eagerly, under jax.jit and under checked_jit (they
-    rendered as a black image, with finite gradients); finite means render as before."""
+    """NaN means in active slots: an error eagerly, under jax.jit and under checked_jit (not a black
+    image with finite gradients); finite means render as usual."""
     from raem_jax._checks import checked_jit
 
     g = random_scene(np.random.default_rng(0), 12)
@@ -411,7 +411,7 @@ def test_nan_means_are_an_error_not_a_black_image():
     out = render(eqx.tree_at(lambda x: x.means, off, g.means.at[0].set(jnp.nan)), cam, pair_capacity=cap)
     assert np.all(np.isfinite(np.asarray(out.rgb)))
     # under jit the check leaves the image bitwise that of the renderer's core without it
-    from raem_jax.render import _render
+    from raem_jax.rendering import _render
 
     checked = jitted(g.means)
     core, _ = jax.jit(lambda m: _render(eqx.tree_at(lambda x: x.means, g, m), cam, None, None, cap))(g.means)

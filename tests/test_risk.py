@@ -345,9 +345,9 @@ def test_path_risk_memory_is_bounded():
     """K = 1e3 by N = 1e6 compiles to a program whose buffers are far below one K x N array."""
     k, n = 1000, 1_000_000
     f32 = jnp.float32
-    plan = risk.search.plan(k, n, "pruned", None, 24)
+    plan = risk._search.plan(k, n, "pruned", None, 24)
     spec = jax.ShapeDtypeStruct
-    lowered = risk.search.path_risk_jit.lower(
+    lowered = risk._search.path_risk_jit.lower(
         spec((k, 3), f32), spec((n, 3), f32), (spec((n,), f32),), spec((n,), jnp.bool_), spec((), f32),
         spec((), f32), spec((n,), jnp.int32),
         aniso=False, method="pruned", block=plan[1], cand=plan[2], k_chunk=plan[3], n_chunk=0, samples=0,
@@ -627,7 +627,7 @@ def test_obstacle_mask_leaves_floor_labelled_gaussians_out_whatever_their_height
 
 def test_concrete_range_checks_agree_with_the_entrywise_ones():
     """The checks on concrete arrays decide from the minimum and maximum: the same verdict as every entry's."""
-    from raem_jax.risk import validate
+    from raem_jax.risk import _validate as validate
 
     checks = [
         (validate.check_finite, lambda a: ~np.isfinite(a)),
@@ -655,7 +655,7 @@ def test_concrete_range_checks_agree_with_the_entrywise_ones():
 
 
 def test_morton_codes_of_all_valid_centers_take_the_plain_bounds():
-    from raem_jax.risk import search
+    from raem_jax.risk import _search as search
 
     m = jnp.asarray(np.random.default_rng(13).normal(size=(500, 3)).astype(np.float32))
     valid = jnp.ones(500, bool)

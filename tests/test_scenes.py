@@ -9,7 +9,8 @@ import trimesh
 
 from raem_jax import scenes
 from raem_jax.groundtruth import RGBDRenderer, supported, surface_distance
-from raem_jax.scenes import MissingFileError, SceneFileError, geometry
+from raem_jax.scenes import MissingFileError, SceneFileError
+from raem_jax.scenes import _geometry as geometry
 
 MESHES = Path(__file__).resolve().parents[1] / ".." / "shared" / "meshes"
 needs_meshes = pytest.mark.skipif(not MESHES.is_dir(), reason=f"real meshes not found at {MESHES}")

@@ -22,7 +22,7 @@ import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from .. import config as _config
+from .. import _toml as _config
 from ..candidates import AIMS, PITCH_DEG
 from ..mapping import MappingConfig
 from ..policies import PolicyConfig, policy_names

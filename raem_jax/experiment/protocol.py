@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import config as _config
+from .. import _toml as _config
 from ..camera import Camera, look_at, stack_cameras
 from ..frames import Frame, camera_to_dict, write_frame
 from ..gaussians import Gaussians

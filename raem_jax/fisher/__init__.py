@@ -14,12 +14,12 @@ Hessian is ``2 J^T J``; here ``H = J^T J`` and ``lambda = 0.1`` is relative to `
 by that factor and that lambda; rankings differ only through lambda.
 The package follows the computation:
 
-* :mod:`.moments` -- the per-slot second moments of a view's derivatives (one reverse traversal of
+* ``_moments`` -- the per-slot second moments of a view's derivatives (one reverse traversal of
   the renderer) and the diagonal ``H_i = diag(J_i^T M_i J_i)`` they give, never a dense Jacobian;
-* :mod:`.scores` -- EIG scores without diagonals: the contracted score as a per-pixel density, in
+* ``_scores`` -- EIG scores without diagonals: the contracted score as a per-pixel density, in
   two forward traversals;
-* :mod:`.views` -- batches of views: stacking, fixed-size compiled chunks, strips;
-* this module -- the checked public functions.
+* ``_views`` -- batches of views: stacking, fixed-size compiled chunks, strips;
+* this module -- the checked public functions (``__all__``).
 
 Only active Gaussians in front of the camera reach a tile list; every other one gets 0.
 
@@ -27,7 +27,7 @@ Only active Gaussians in front of the camera reach a tile list; every other one 
 split it into chunks of ``chunk`` views and run one jit-compiled function per chunk (``lax.map``
 over its views, not ``vmap``: a vmapped traversal runs every view to the longest list). The pair
 capacity (static size of the tile lists) is computed once for all the views, by the renderer's
-one rule (:func:`raem_jax.render.resolve_pair_capacity`). ``scale < 1`` scores every candidate at
+one rule (:func:`raem_jax.rendering.resolve_pair_capacity`). ``scale < 1`` scores every candidate at
 a lower resolution (:meth:`Camera.scaled`); the diagonal is a pixel sum, so only the ranking
 matters there (``docs/fisher.md`` reports the rank correlation it keeps). Timings:
 ``docs/benchmarks.md``.
@@ -36,25 +36,21 @@ matters there (``docs/fisher.md`` reports the rank correlation it keeps). Timing
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._checks import is_traced
+from .._checks import check_gaussians, check_number, is_traced
 from ..camera import Camera
 from ..gaussians import Gaussians
-from ..render import render_features, resolve_pair_capacity
-from . import moments, scores, views
-from .moments import N_PARAMS, pack_parameters, unpack_parameters, view_diagonal, view_score_shares
-from .scores import view_score_total
-from .views import CONCURRENT_CHUNKS, DEFAULT_CHUNK, as_stacked, canonical_camera, kept_gaussians, map_chunks, strips
+from ..rendering import render_features, resolve_pair_capacity
+from ._moments import N_PARAMS, pack_parameters, unpack_parameters, view_diagonal, view_score_shares
+from ._scores import view_score_total
+from ._views import CONCURRENT_CHUNKS, DEFAULT_CHUNK, as_stacked, canonical_camera, kept_gaussians, map_chunks, strips
 
 __all__ = [
-    "CONCURRENT_CHUNKS",
-    "DEFAULT_CHUNK",
     "N_PARAMS",
     "accumulate",
     "as_stacked",
@@ -63,13 +59,10 @@ __all__ = [
     "eig_scores",
     "kept_gaussians",
     "map_chunks",
-    "moments",
     "pack_parameters",
-    "scores",
     "uncertainty_image",
     "unpack_parameters",
     "view_fisher_diagonal",
-    "views",
 ]
 
 
@@ -97,37 +90,20 @@ def _chunk_diagonals(gaussians, cameras, depth_weight, pair_cap, with_depth):
 
 
 # ---------------------------------------------------------------------------------- checks
-def _check_gaussians(fn: str, gaussians):
-    if not isinstance(gaussians, Gaussians):
-        raise TypeError(f"{fn}: expected Gaussians, got {type(gaussians).__name__}")
-
-
 def _check_depth_weight(fn: str, depth_weight) -> float:
     if is_traced(depth_weight):
         raise ValueError(f"{fn}: depth_weight must be a concrete number (it selects the compiled variant)")
-    try:
-        dw = float(depth_weight)
-    except (TypeError, ValueError):
-        dw = math.nan
-    if not (math.isfinite(dw) and dw >= 0):
-        raise ValueError(f"{fn}: depth_weight must be non-negative and finite, got {depth_weight!r}")
-    return dw
+    return check_number(fn, "depth_weight", depth_weight, lo=0)
 
 
 def _check_lam(fn: str, lam) -> None:
-    if is_traced(lam):
-        return
-    try:
-        ok = float(lam) > 0 and math.isfinite(float(lam))
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"{fn}: lam must be positive and finite, got {lam!r}")
+    if not is_traced(lam):
+        check_number(fn, "lam", lam, lo=0, lo_open=True)
 
 
 def _one_view_args(fn: str, gaussians, camera, depth_weight, pair_capacity):
     """Checked arguments of a one-view function: the canonical camera, depth weight, pair capacity."""
-    _check_gaussians(fn, gaussians)
+    check_gaussians(fn, gaussians)
     if not isinstance(camera, Camera) or camera.batch_shape:
         raise ValueError(f"{fn}: expected one unbatched Camera (use accumulate / eig_scores for batches)")
     dw = _check_depth_weight(fn, depth_weight)
@@ -158,14 +134,16 @@ def view_fisher_diagonal(
     is computed as :data:`CONCURRENT_CHUNKS` vertical strips at once (:func:`.views.strips`, a CPU
     speed path; the strips sum to the whole view).
 
-    Arguments:
-        gaussians: the map.
-        camera: one unbatched camera.
-        depth_weight: weight of the depth term ``depth_weight * (d D / d w_j)^2`` (0: color only).
-        pair_capacity: static size of the tile lists (:func:`raem_jax.render.resolve_pair_capacity`).
+    **Arguments:**
 
-    Returns:
-        A ``gaussians``-shaped pytree of the diagonal (``active`` passed through; inactive slots 0).
+    - ``gaussians``: the map.
+    - ``camera``: one unbatched camera.
+    - ``depth_weight``: weight of the depth term ``depth_weight * (d D / d w_j)^2`` (0: color only).
+    - ``pair_capacity``: static size of the tile lists
+      (:func:`raem_jax.rendering.resolve_pair_capacity`).
+
+    **Returns:** a ``gaussians``-shaped pytree of the diagonal (``active`` passed through; inactive
+    slots 0).
     """
     camera, dw, cap = _one_view_args("view_fisher_diagonal", gaussians, camera, depth_weight, pair_capacity)
     parts = strips(camera, CONCURRENT_CHUNKS)
@@ -185,18 +163,20 @@ def accumulate(
 ) -> Gaussians:
     """``H_train = sum over the captured views of H(x)`` (SPEC 8).
 
-    Arguments:
-        gaussians: the map.
-        cameras: the captured views: a list of cameras, a stacked camera or one camera.
-        depth_weight: weight of the depth term of every diagonal (0: color only).
-        chunk: views per compiled chunk (speed and memory only).
-        pair_capacity: static size of the tile lists (:func:`raem_jax.render.resolve_pair_capacity`).
+    **Arguments:**
 
-    Returns:
-        A ``gaussians``-shaped pytree holding ``H_train`` for every parameter (inactive slots 0).
+    - ``gaussians``: the map.
+    - ``cameras``: the captured views: a list of cameras, a stacked camera or one camera.
+    - ``depth_weight``: weight of the depth term of every diagonal (0: color only).
+    - ``chunk``: views per compiled chunk (speed and memory only).
+    - ``pair_capacity``: static size of the tile lists
+      (:func:`raem_jax.rendering.resolve_pair_capacity`).
+
+    **Returns:** a ``gaussians``-shaped pytree holding ``H_train`` for every parameter (inactive
+    slots 0).
     """
     fn = "accumulate"
-    _check_gaussians(fn, gaussians)
+    check_gaussians(fn, gaussians)
     cams = as_stacked(fn, cameras, gaussians.dtype)
     dw = _check_depth_weight(fn, depth_weight)
     cap = resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
@@ -226,22 +206,23 @@ def eig_scores(
     Computed without forming ``H(x)`` (:mod:`.scores`); lambda is relative to ``J^T J`` (module
     docstring).
 
-    Arguments:
-        gaussians: the map.
-        cameras: the candidate views: a list of cameras, a stacked camera or one camera.
-        h_train: ``H_train`` from :func:`accumulate` on the same map.
-        lam: the prior lambda > 0.
-        mask: bool (N,): restrict the sum to the parameters of those Gaussians (RaEM's M(p)).
-        depth_weight: weight of the depth term (0: color only).
-        scale: score every candidate at this fraction of its resolution (``< 1`` is a proxy).
-        chunk: views per compiled chunk (speed and memory only).
-        pair_capacity: static size of the tile lists (:func:`raem_jax.render.resolve_pair_capacity`).
+    **Arguments:**
 
-    Returns:
-        The scores, shape (C,), one per candidate in order.
+    - ``gaussians``: the map.
+    - ``cameras``: the candidate views: a list of cameras, a stacked camera or one camera.
+    - ``h_train``: ``H_train`` from :func:`accumulate` on the same map.
+    - ``lam``: the prior lambda > 0.
+    - ``mask``: bool (N,): restrict the sum to the parameters of those Gaussians (RaEM's M(p)).
+    - ``depth_weight``: weight of the depth term (0: color only).
+    - ``scale``: score every candidate at this fraction of its resolution (``< 1`` is a proxy).
+    - ``chunk``: views per compiled chunk (speed and memory only).
+    - ``pair_capacity``: static size of the tile lists
+      (:func:`raem_jax.rendering.resolve_pair_capacity`).
+
+    **Returns:** the scores, shape (C,), one per candidate in order.
     """
     fn = "eig_scores"
-    _check_gaussians(fn, gaussians)
+    check_gaussians(fn, gaussians)
     _check_lam(fn, lam)
     cams = as_stacked(fn, cameras)
     if scale != 1.0:
@@ -286,7 +267,7 @@ def uncertainty_image(
     The image is ``sum_i w_i u_i`` (not normalized by the silhouette), as a color is rendered.
     """
     fn = "uncertainty_image"
-    _check_gaussians(fn, gaussians)
+    check_gaussians(fn, gaussians)
     _check_lam(fn, lam)
     inv = _inverse_weights(gaussians, h_train, lam, None)
     u = jnp.mean(inv, -1)

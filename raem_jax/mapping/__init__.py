@@ -1,24 +1,24 @@
 """Scene fitting (SPEC 5), SplaTAM-style: initialization, densification, optimistix fitting, the ``Mapper``.
 
-- :mod:`~raem_jax.mapping.initialize`: new Gaussians from an RGB-D view (:func:`unproject`) and the
+- :mod:`~raem_jax.mapping._initialize`: new Gaussians from an RGB-D view (:func:`unproject`) and the
   pixels a new view adds them at (:func:`densify_mask`);
-- :mod:`~raem_jax.mapping.fitting`: the window loss and the optimistix/Adam fit (:func:`fit`);
-- :mod:`~raem_jax.mapping.mapper`: :class:`Mapper`, one view at a time, saved and restored whole;
-- :mod:`~raem_jax.mapping.floor`: which pixels of a view see the floor (:func:`floor_pixels`),
+- :mod:`~raem_jax.mapping._fitting`: the window loss and the optimistix/Adam fit (:func:`fit`);
+- :mod:`~raem_jax.mapping._mapper`: :class:`Mapper`, one view at a time, saved and restored whole;
+- :mod:`~raem_jax.mapping._floor`: which pixels of a view see the floor (:func:`floor_pixels`),
   the labels new Gaussians are born with;
-- :mod:`~raem_jax.mapping.refine`: the coarse Gaussians a finer view supersedes
+- :mod:`~raem_jax.mapping._refine`: the coarse Gaussians a finer view supersedes
   (:func:`superseded_by`);
-- :mod:`~raem_jax.mapping.quality`: a fitted map against a view (:func:`view_quality`) and how
+- :mod:`~raem_jax.mapping._quality`: a fitted map against a view (:func:`view_quality`) and how
   frontally the training views saw each pixel's surface (:func:`surface_sampling`).
 """
 
-from .config import MappingConfig
-from .fitting import Evaluation, FitResult, View, WindowLoss, fit, make_solver, view_terms, window_value_and_grad, window_views
-from .floor import floor_pixels
-from .initialize import back_project, densify_mask, unproject
-from .mapper import Mapper, MappingError, MappingStep, fit_views
-from .quality import ViewQuality, surface_normals, surface_points, surface_sampling, view_quality
-from .refine import superseded_by
+from ._config import MappingConfig
+from ._fitting import Evaluation, FitResult, View, WindowLoss, fit, make_solver, view_terms, window_value_and_grad, window_views
+from ._floor import floor_pixels
+from ._initialize import back_project, densify_mask, unproject
+from ._mapper import Mapper, MappingError, MappingStep, fit_views
+from ._quality import ViewQuality, surface_normals, surface_points, surface_sampling, view_quality
+from ._refine import superseded_by
 
 __all__ = [
     "Evaluation",

@@ -28,9 +28,10 @@ Choices the SPEC leaves open, made here:
   propagates (AV@R +inf, level-set risk 0, masking radius 0); NaN and -inf are errors.
 * **Level-set cutoff** d_s defaults to 0.5 m (the paper gives none).
 
-The package: :mod:`.validate` (the eager argument checks, shared with :mod:`raem_jax.metrics`),
-:mod:`.stats` (signed-distance statistics per pair), :mod:`.search` (the exact pruned search for
-the minimum over Gaussians and its brute-force twin), and this module's public functions.
+The package: ``_validate`` (the eager argument checks, shared with :mod:`raem_jax.metrics`),
+``_stats`` (signed-distance statistics per pair), ``_search`` (the exact pruned search for the
+minimum over Gaussians and its brute-force twin), and this module's public functions
+(``__all__``).
 
 **Gaussians in, covariances kept.** :func:`path_risk`, :func:`environment_mask` and
 :func:`raem_jax.metrics.closest_distance` take a :class:`~raem_jax.gaussians.Gaussians` in place
@@ -54,10 +55,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from .._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints, check_positive_int, pow2_ceil, pow2_floor
 from ..gaussians import Gaussians
-from . import search, stats, validate
-from .search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
-from .stats import distance_stats, gaussian_params, kappa_of
-from .validate import (
+from ._search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
+from ._stats import distance_stats, gaussian_params, kappa_of
+from ._validate import (
     as_dtype,
     check_eps,
     check_finite,
@@ -84,9 +84,6 @@ __all__ = [
     "masking_radius",
     "obstacle_mask",
     "path_risk",
-    "search",
-    "stats",
-    "validate",
     "value_at_risk",
 ]
 
@@ -191,27 +188,27 @@ def path_risk(
     Ties go to the lowest index; with no obstacle Gaussian left alpha_k = +inf and the index is -1.
     Inputs are validated eagerly (a one-line ``ValueError`` naming the argument).
 
-    Arguments:
-        waypoints: the path, (K, 3) meters.
-        means: a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic, its
-            sigmas otherwise, its opacities for ``min_opacity``), or the centers (N, 3).
-        sigmas_or_covariances: with bare means, the sigmas (N,) or covariances (N, 3, 3); with a
-            Gaussians, omit it (a scalar here is read as ``eps``: ``path_risk(path, g, 0.1)``).
-        eps: AV@R confidence level in (0, 1).
-        obstacle_mask: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`); a
-            Gaussians' inactive slots never are, with or without it.
-        robot_radius: subtracted from alpha (>= 0).
-        opacities: (N,) for ``min_opacity`` (taken from a Gaussians when omitted).
-        min_opacity: Gaussians below this opacity are not obstacles (0: off).
-        segment_samples: points added inside each segment (module docstring).
-        method: "pruned" (exact block search), "brute" (chunked double loop) or "auto" (brute
-            force up to 2^20 pairs); the result is the same.
-        block_size: block size of the pruned search (speed only).
-        candidate_blocks: blocks evaluated per round of the pruned search (speed only).
+    **Arguments:**
 
-    Returns:
-        ``(alpha, index)``: alpha_k (K,) in the dtype of the inputs and the index (K,) int32 of
-        the AV@R-closest Gaussian (-1 where there is none).
+    - ``waypoints``: the path, (K, 3) meters.
+    - ``means``: a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic, its
+      sigmas otherwise, its opacities for ``min_opacity``), or the centers (N, 3).
+    - ``sigmas_or_covariances``: with bare means, the sigmas (N,) or covariances (N, 3, 3); with a
+      Gaussians, omit it (a scalar here is read as ``eps``: ``path_risk(path, g, 0.1)``).
+    - ``eps``: AV@R confidence level in (0, 1).
+    - ``obstacle_mask``: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`); a
+      Gaussians' inactive slots never are, with or without it.
+    - ``robot_radius``: subtracted from alpha (>= 0).
+    - ``opacities``: (N,) for ``min_opacity`` (taken from a Gaussians when omitted).
+    - ``min_opacity``: Gaussians below this opacity are not obstacles (0: off).
+    - ``segment_samples``: points added inside each segment (module docstring).
+    - ``method``: "pruned" (exact block search), "brute" (chunked double loop) or "auto" (brute
+      force up to 2^20 pairs); the result is the same.
+    - ``block_size``: block size of the pruned search (speed only).
+    - ``candidate_blocks``: blocks evaluated per round of the pruned search (speed only).
+
+    **Returns:** ``(alpha, index)``: alpha_k (K,) in the dtype of the inputs and the index (K,)
+    int32 of the AV@R-closest Gaussian (-1 where there is none).
     """
     fn = "path_risk"
     active = means.active_bool if isinstance(means, Gaussians) else None
@@ -272,15 +269,13 @@ def obstacle_mask(
 
     **Arguments:**
 
-    - `gaussians_or_means`: a :class:`Gaussians` (its active mask, opacities and floor labels
-      are read) or bare (N, 3) means (all active, unlabelled; ``min_opacity`` must then be 0).
-    - `floor_height`: the floor's z (m), or None for no floor rule.
-    - `margin`: how far above the floor a center still counts as floor (m, >= 0).
-    - `min_opacity`: the least opacity of an obstacle.
+    - ``gaussians_or_means``: a :class:`Gaussians` (its active mask, opacities and floor labels are
+      read) or bare (N, 3) means (all active, unlabelled; ``min_opacity`` must then be 0).
+    - ``floor_height``: the floor's z (m), or None for no floor rule.
+    - ``margin``: how far above the floor a center still counts as floor (m, >= 0).
+    - ``min_opacity``: the least opacity of an obstacle.
 
-    **Returns:**
-
-    A boolean (N,) mask.
+    **Returns:** a boolean (N,) mask.
     """
     fn = "obstacle_mask"
     labels = None

@@ -167,13 +167,13 @@ def pair_capacity(gaussians: Gaussians, cameras: Camera, *, headroom: float = 1.
     completely inside a caller's ``jit``/``vmap``; ``headroom > 1`` leaves room for Gaussians that
     move or grow during optimization.
 
-    Arguments:
-        gaussians: the map.
-        cameras: one :class:`~raem_jax.camera.Camera` or a stacked one.
-        headroom: factor on the exact pair count before bucketing.
+    **Arguments:**
 
-    Returns:
-        A power of two >= :data:`MIN_PAIR_CAPACITY` (a Python int).
+    - ``gaussians``: the map.
+    - ``cameras``: one :class:`~raem_jax.camera.Camera` or a stacked one.
+    - ``headroom``: factor on the exact pair count before bucketing.
+
+    **Returns:** a power of two >= :data:`MIN_PAIR_CAPACITY` (a Python int).
     """
     return _bucket(math.ceil(int(_max_pairs(gaussians, cameras)) * headroom))
 

@@ -7,13 +7,12 @@ naming the function and the argument; traced inputs (inside a caller's ``jit``) 
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .._checks import device_array, is_traced
+from .._checks import device_array, error_if, is_traced
 
 __all__ = [
     "as_dtype",
@@ -42,7 +41,7 @@ def check_values(fn: str, name: str, x, bad, problem: str, *, range_ok=None):
     """
     msg = f"{fn}: {name} {problem}"
     if is_traced(x):
-        return eqx.error_if(x, jnp.any(bad(jnp, x)), msg)
+        return error_if(x, jnp.any(bad(jnp, x)), msg)
     a = np.asarray(x)
     if range_ok is not None:
         failed = a.size > 0 and not range_ok(a.min(), a.max())

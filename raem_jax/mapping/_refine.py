@@ -43,7 +43,7 @@ from jaxtyping import Bool
 from .._checks import check_number
 from ..frames import FrameLike
 from ..gaussians import Gaussians
-from .quality import surface_normals, surface_points
+from ._quality import surface_normals, surface_points
 
 __all__ = ["RULES", "superseded_by"]
 
@@ -60,14 +60,13 @@ def superseded_by(gaussians: Gaussians, frame: FrameLike, *, rule: str = "supers
 
     **Arguments:**
 
-    - `gaussians`: the map before the view densifies.
-    - `frame`: the new view (z-depth with 0 = no hit, camera).
-    - `rule`: ``"supersede"``, ``"naive"`` or ``"off"`` (nothing is superseded).
-    - `factor`: the refine factor ``c`` (> 1).
+    - ``gaussians``: the map before the view densifies.
+    - ``frame``: the new view (z-depth with 0 = no hit, camera).
+    - ``rule``: ``"supersede"``, ``"naive"`` or ``"off"`` (nothing is superseded).
+    - ``factor``: the refine factor ``c`` (> 1).
 
-    **Returns:**
-
-    A boolean (N,) NumPy array, True for the Gaussians to remove (never an inactive slot).
+    **Returns:** a boolean (N,) NumPy array, True for the Gaussians to remove (never an inactive
+    slot).
     """
     if rule not in RULES:
         raise ValueError(f"superseded_by: rule must be one of {', '.join(map(repr, RULES))}, got {rule!r}")

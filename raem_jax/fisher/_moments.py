@@ -2,7 +2,7 @@
 
 Inside a pixel, every output derivative with respect to Gaussian i goes through the slot's eight
 image-space values ``theta = (u, v, r, o, c_r, c_g, c_b, z)``. The reverse traversal of the
-renderer (:func:`raem_jax.render.reverse_traversal`) visits every (tile, slot) pair once and
+renderer (:func:`raem_jax.rendering.reverse_traversal`) visits every (tile, slot) pair once and
 reduces the pixel sums of the 8 x 8 second moment
 ``M_i = sum_p (sum_c g_c g_c^T + depth_weight g_D g_D^T)`` to the few numbers per slot that the
 diagonal needs (:func:`moment_layout`: 8, or 11 with depth), scattered into the slot's Gaussian.
@@ -21,7 +21,8 @@ from jaxtyping import Array, Float
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from ..render import FINE_TILE, SlotContext, bin_tiles, forward_traversal, project, reverse_traversal
+from ..rendering import SlotContext, bin_tiles, forward_traversal, project, reverse_traversal
+from ..rendering._binning import FINE_TILE
 
 __all__ = [
     "N_PARAMS",
@@ -46,7 +47,7 @@ XX, XY, XD, YY, YD, DD, OO, WW, ZU, ZV, ZR = range(11)
 #: Basis pairs ``(i, j)`` over ``(dx, dy, d^2, 1)`` whose moments reach the diagonal, in moment order.
 GEO_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2), (3, 3))
 #: Slots per chunk of the forward pass and of the moment pass of a Fisher diagonal (the moment
-#: pass's slot function is heavier than the VJP's and prefers fewer unrolled slots; measured, see
+#: pass's slot function is heavier than the VJP's: fewer unrolled slots; the choice is in
 #: docs/benchmarks.md, "Where the code's choices are measured").
 FORWARD_CHUNK = 8
 REVERSE_CHUNK = 4

@@ -12,7 +12,7 @@ room corners. Doors join rooms that share at least 1.6 m of wall, along a seeded
 the rooms (every room is reachable, no loops). The largest room is the living room; the others are a
 kitchen, an office and a bedroom in seeded order. Each room has its own tiled floor. No ceiling.
 
-**Furniture** (models from :mod:`raem_jax.scenes.furniture`, chosen by role per room type):
+**Furniture** (models from :mod:`raem_jax.scenes._furniture`, chosen by role per room type):
 a living room gets a sofa, 1-2 shelves, a dining table with 2-4 chairs and maybe an armchair; a
 kitchen a run of 2-4 counter modules (at most one sink) with 1-4 upper cabinets hanging above them at
 1.45 m, a fridge and a table with 2-3 chairs or stools; an office 1-2 desks each with a chair in front
@@ -56,10 +56,10 @@ import itertools
 import numpy as np
 import trimesh
 
-from . import geometry
-from .furniture import catalog, load_model
-from .procedural import _Builder, baked_shading
-from .scene import FLOOR_MARGIN, ROBOT_HEIGHT, Scene
+from . import _geometry as geometry
+from ._furniture import catalog, load_model
+from ._procedural import _Builder, baked_shading
+from ._scene import FLOOR_MARGIN, ROBOT_HEIGHT, Scene
 
 __all__ = [
     "Apartment",
@@ -702,16 +702,16 @@ def apartment(seed: int, *, rooms: int = 3, name: str | None = None) -> Apartmen
     """A furnished apartment drawn from ``seed`` under the module's rules.
 
     **Arguments:**
-        seed: a non-negative integer: it draws the layout, the furniture and the path.
-        rooms: the number of rooms, 2 to 4.
-        name: the scene's name (default ``"apartment_seed<seed>_rooms<rooms>"``); it also seeds the
-            jitter of the walls' and floors' colors, as in the procedural suite. The same seed,
-            rooms and name give the same bits.
 
-    **Returns:**
-        An :class:`Apartment`: its :class:`Scene` (floor at z = 0, 10 waypoints) with the rooms,
-        doors and pieces it was built from. Raises ``ValueError`` for bad arguments and
-        :class:`raem_jax.scenes.furniture.FurnitureCatalogError` (one line) without the furniture catalog.
+    - ``seed``: a non-negative integer: it draws the layout, the furniture and the path.
+    - ``rooms``: the number of rooms, 2 to 4.
+    - ``name``: the scene's name (default ``"apartment_seed<seed>_rooms<rooms>"``); it also seeds
+      the jitter of the walls' and floors' colors, as in the procedural suite. The same seed, rooms
+      and name give the same bits.
+
+    **Returns:** an :class:`Apartment`: its :class:`Scene` (floor at z = 0, 10 waypoints) with the
+    rooms, doors and pieces it was built from. Raises ``ValueError`` for bad arguments and
+    :class:`raem_jax.scenes.FurnitureCatalogError` (one line) without the furniture catalog.
     """
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"apartment: seed must be a non-negative integer, got {seed!r}")

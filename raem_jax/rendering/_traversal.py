@@ -6,7 +6,7 @@ tiles at once, scanning the tile lists slot by slot in chunks until every pixel 
 that stop on their own. A slot function folds any per-pixel reduction (ray entropy, EIG scores)
 into the same pass. :func:`reverse_traversal` rebuilds the transmittance backwards from its final
 value, as the reference CUDA rasterizers do, and reduces every slot over its pixels: the custom
-VJP of :func:`raem_jax.render.composite`, Fisher diagonals and any other per-slot sum.
+VJP of :func:`raem_jax.rendering.composite`, Fisher diagonals and any other per-slot sum.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from .binning import ALPHA_MAX, ALPHA_MIN, TRANSMITTANCE_MIN, ProjectedGaussians, TileBins
+from ._binning import ALPHA_MAX, ALPHA_MIN, TRANSMITTANCE_MIN, ProjectedGaussians, TileBins
 
 __all__ = [
     "BLOCK_PIXELS",

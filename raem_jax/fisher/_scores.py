@@ -1,7 +1,7 @@
 """EIG scores without diagonals: the contracted score of a view in two forward traversals.
 
 ``sum_j inv_j H_j = sum M_(theta theta') Q_(theta theta')`` with ``Q = J diag(inv) J^T``
-(``inv = 1 / (H_train + lambda)``, :func:`raem_jax.fisher.moments.moment_weights`), so every slot's
+(``inv = 1 / (H_train + lambda)``, :func:`raem_jax.fisher._moments.moment_weights`), so every slot's
 contribution is a density over its pixels. A first forward pass composites every pixel's final
 color ``C``; a second folds the densities into one per-pixel sum, each slot's ``d out / d alpha``
 formed as ``(f_i T_i - R) / (1 - alpha)`` with ``R = C - sum_{j<i} w_j f_j``
@@ -15,19 +15,19 @@ import jax.numpy as jnp
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from ..render import ALPHA_MAX, ForwardContext, forward_traversal, tiles_to_image
-from .moments import DD, GEO_PAIRS, OO, WW, XD, XX, XY, YD, YY, ZR, ZU, ZV, binned_view, moment_weights
+from ..rendering import ALPHA_MAX, ForwardContext, forward_traversal, tiles_to_image
+from ._moments import DD, GEO_PAIRS, OO, WW, XD, XX, XY, YD, YY, ZR, ZU, ZV, binned_view, moment_weights
 
 __all__ = ["SCORE_CHUNK", "density_coefficients", "view_score_total"]
 
-#: Slots per chunk of the score density pass (measured, docs/benchmarks.md).
+#: Slots per chunk of the score density pass (the choice is in docs/benchmarks.md).
 SCORE_CHUNK = 16
 
 
 def density_coefficients(gaussians: Gaussians, camera: Camera, proj, inv, depth_weight, with_depth: bool):
     """Per-Gaussian coefficients of a slot's score density over the pixel basis ``(dx, dy, d^2, 1)``.
 
-    Columns, indexed as the moments (:data:`~raem_jax.fisher.moments.XX` ...): the 7 :data:`GEO_PAIRS` coefficients of ``P(dx, dy)`` (the moment weights times the
+    Columns, indexed as the moments (:data:`~raem_jax.fisher._moments.XX` ...): the 7 :data:`GEO_PAIRS` coefficients of ``P(dx, dy)`` (the moment weights times the
     constants of ``d alpha / d (u, v, r, o)``), the ``w^2`` weight and, with depth, the 3 (u, v, r)
     coefficients of the depth cross term (times ``depth_weight``).
     """

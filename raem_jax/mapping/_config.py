@@ -1,4 +1,4 @@
-"""The mapping's settings (SPEC 5) as a frozen dataclass that :func:`raem_jax.config.load_config` reads."""
+"""The mapping's settings (SPEC 5) as a frozen dataclass that :func:`raem_jax.load_config` reads."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ class MappingConfig:
     #: Refinement, where a new view resolves a surface much finer than the map's Gaussians there:
     #: ``"supersede"`` (the default) replaces the coarse Gaussians that the view sees whole on its
     #: surface by Gaussians at its own footprint, ``"naive"`` drops every coarse Gaussian on the
-    #: surface it sees (shown to fail, kept for comparison), ``"off"`` is SplaTAM's plain rule
+    #: surface it sees (for comparison: it fails, ``docs/mapping.md``), ``"off"`` is SplaTAM's plain rule
     #: (``docs/mapping.md``, "Refinement").
     refine: Literal["off", "naive", "supersede"] = "supersede"
     #: A Gaussian is coarse for a view when its sigma exceeds this x the view's pixel footprint z / f.

@@ -24,8 +24,8 @@ from collections.abc import Callable
 import numpy as np
 import trimesh
 
-from . import geometry
-from .scene import ROBOT_HEIGHT, Scene
+from . import _geometry as geometry
+from ._scene import ROBOT_HEIGHT, Scene
 
 __all__ = ["procedural", "suite", "DEFAULT_SCENE"]
 

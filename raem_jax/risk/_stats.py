@@ -14,15 +14,14 @@ from __future__ import annotations
 import math
 from functools import partial
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.scipy.special import ndtri
 from jaxtyping import Array, Float
 
 from .._backend import rounding_zero
-from .._checks import Means, Spread, Waypoints, is_traced
-from .validate import as_dtype, check_finite, check_points, check_sigma, float_dtype, real_array
+from .._checks import Means, Spread, Waypoints, error_if, is_traced
+from ._validate import as_dtype, check_finite, check_points, check_sigma, float_dtype, real_array
 
 __all__ = ["cov_summary", "distance_stats", "eig_extremes", "gaussian_params", "kappa_of", "pair_avar", "pair_stats", "stats_at_index", "sym6"]
 
@@ -87,7 +86,7 @@ def gaussian_params(fn: str, name: str, x, dtype, n: int):
     for bad, problem in ((asym, "must be symmetric"), (not_psd, "must be positive semi-definite")):
         msg = f"{fn}: {name} {problem}"
         if is_traced(bad):
-            lmax = eqx.error_if(lmax, bad, msg)
+            lmax = error_if(lmax, bad, msg)
         elif bool(bad):
             raise ValueError(msg)
     return True, (*c6, lmax)

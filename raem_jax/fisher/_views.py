@@ -21,7 +21,7 @@ from .._backend import run_chunks
 from .._checks import check_positive_int, is_traced
 from ..camera import Camera, stack_cameras
 from ..gaussians import Gaussians
-from ..render import TILE
+from ..rendering._binning import TILE
 
 __all__ = ["CONCURRENT_CHUNKS", "DEFAULT_CHUNK", "as_stacked", "canonical_camera", "kept_gaussians", "map_chunks", "strips"]
 

@@ -20,8 +20,7 @@ compiled call (``value_and_grad`` of :func:`compiled_steps`, shared by all views
 bucket and pair table), the window's views run from host threads (:func:`raem_jax._backend.run_chunks`), and the
 solver's step receives their sum as its objective, a function whose value and gradient at the
 current map are the summed ones (:class:`WindowLoss`). One compiled program per view, not one over
-the whole window: the gradient of the window's views mapped in one program was slower
-(``docs/benchmarks.md``, "Mapping").
+the whole window (the choice is in ``docs/benchmarks.md``, "Mapping").
 """
 
 from __future__ import annotations
@@ -40,8 +39,8 @@ from jaxtyping import Array, Float, Int
 from .._backend import run_chunks
 from ..camera import Camera
 from ..gaussians import Gaussians
-from ..render import render_rgbd
-from .config import MappingConfig
+from ..rendering import render_rgbd
+from ._config import MappingConfig
 
 __all__ = [
     "CONCURRENT_VIEWS",
@@ -77,7 +76,7 @@ def view_terms(g: Gaussians, view: View, pair_capacity: int) -> tuple[Array, Arr
     """One view's color and depth L1 sums, and the truncated tiles of its render.
 
     The silhouette, which the loss does not read, is not rendered
-    (:func:`raem_jax.render.render_rgbd`).
+    (:func:`raem_jax.rendering.render_rgbd`).
     """
     rgb, depth, overflow = render_rgbd(g, view.camera, pair_capacity=pair_capacity)
     l_rgb = jnp.sum(jnp.abs(rgb - view.rgb))
@@ -241,15 +240,13 @@ def fit(
 
     **Arguments:**
 
-    - `g`: the map to start from (its capacity and active mask stay fixed).
-    - `window_at`: the keyframe window of iteration ``i`` (0-based): its views, at least one.
-    - `config`: learning rates, depth weight and iteration budget.
-    - `pair_capacity`: the static size of the renders' tile lists.
-    - `on_iteration`: called with ``(i, loss)`` after every iteration (progress reports).
+    - ``g``: the map to start from (its capacity and active mask stay fixed).
+    - ``window_at``: the keyframe window of iteration ``i`` (0-based): its views, at least one.
+    - ``config``: learning rates, depth weight and iteration budget.
+    - ``pair_capacity``: the static size of the renders' tile lists.
+    - ``on_iteration``: called with ``(i, loss)`` after every iteration (progress reports).
 
-    **Returns:**
-
-    A :class:`FitResult`. Raises :class:`NonFiniteLoss` at the first non-finite loss.
+    **Returns:** a :class:`FitResult`. Raises :class:`NonFiniteLoss` at the first non-finite loss.
     """
     if config.iterations == 0:
         return FitResult(g, (), "max_steps_reached", 0)

@@ -9,7 +9,7 @@ import trimesh
 from jaxtyping import ArrayLike, Real
 
 from .._checks import NestedList
-from . import geometry
+from . import _geometry as geometry
 
 __all__ = ["Scene", "ROBOT_HEIGHT", "FLOOR_MARGIN"]
 

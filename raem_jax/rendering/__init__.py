@@ -2,17 +2,18 @@
 
 The renderer is a small package whose modules follow the pipeline:
 
-1. :mod:`.binning` -- :func:`project` (Gaussians to image-space splats) and :func:`bin_tiles`
+1. ``_binning`` -- :func:`project` (Gaussians to image-space splats) and :func:`bin_tiles`
    (front-to-back (tile, splat) lists, of any length, in one flat array of static size, the *pair
    capacity*).
-2. :mod:`.traversal` -- the engines: :func:`forward_traversal` (front-to-back compositing, with an
+2. ``_traversal`` -- the engines: :func:`forward_traversal` (front-to-back compositing, with an
    optional per-pixel reduction) and :func:`reverse_traversal` (back-to-front, reducing every slot
    over its pixels).
 3. This module -- :func:`composite` with its custom VJP (the reverse traversal), and the public
    :func:`render` / :func:`render_features` returning ``RenderOutput(rgb, depth, silhouette,
    overflow)``.
 
-Every name of the former ``raem_jax/render.py`` is importable from ``raem_jax.render``.
+The public names are those of ``__all__``, all importable from here; the tuning constants (tile
+sizes, unrolls, block and capacity sizes) live in the private modules beside the code they tune.
 """
 
 from __future__ import annotations
@@ -24,14 +25,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .._checks import check_positive_int, is_traced
+from .._checks import check_gaussians, check_positive_int, error_if, is_traced
 from ..camera import Camera
 from ..gaussians import Gaussians
-from .binning import (
+from ._binning import (
     ALPHA_MAX,
     ALPHA_MIN,
-    FINE_TILE,
-    MIN_PAIR_CAPACITY,
     TILE,
     TRANSMITTANCE_MIN,
     ProjectedGaussians,
@@ -43,11 +42,8 @@ from .binning import (
     pair_capacity,
     project,
     resolve_pair_capacity,
-    sort_keys,
 )
-from .traversal import (
-    BLOCK_PIXELS,
-    CHUNK,
+from ._traversal import (
     ForwardContext,
     SlotContext,
     Traversal,
@@ -59,19 +55,13 @@ from .traversal import (
 __all__ = [
     "ALPHA_MAX",
     "ALPHA_MIN",
-    "BLOCK_PIXELS",
-    "CHUNK",
-    "FINE_TILE",
-    "MIN_PAIR_CAPACITY",
-    "TILE",
     "TRANSMITTANCE_MIN",
-    "VJP_CHUNK",
+    "ForwardContext",
     "ProjectedGaussians",
     "RenderOutput",
-    "TileBins",
-    "ForwardContext",
-    "Traversal",
     "SlotContext",
+    "TileBins",
+    "Traversal",
     "bin_tiles",
     "composite",
     "count_pairs",
@@ -85,14 +75,12 @@ __all__ = [
     "render_rgbd",
     "resolve_pair_capacity",
     "reverse_traversal",
-    "sort_keys",
     "tiles_to_image",
 ]
 
 
-#: Slots per loop iteration of the VJP's reverse traversal: a shorter unroll than the forward's
-#: :data:`CHUNK`, whose per-slot work is heavier; the unroll of 16 compiled to slower code
-#: (``docs/benchmarks.md``, "Mapping", "Faster iterations": the measured unrolls).
+#: Slots per loop iteration of the VJP's reverse traversal: a shorter unroll than the forward
+#: traversal's, for its heavier per-slot work (the choice is in ``docs/benchmarks.md``).
 VJP_CHUNK = 3
 
 
@@ -196,8 +184,7 @@ def _render(gaussians: Gaussians, camera: Camera, extra, tile_capacity, pair_cap
 
 
 def _check_render_args(fn: str, gaussians, camera, tile_capacity):
-    if not isinstance(gaussians, Gaussians):
-        raise TypeError(f"{fn}: expected Gaussians, got {type(gaussians).__name__}")
+    check_gaussians(fn, gaussians)
     if not isinstance(camera, Camera):
         raise TypeError(f"{fn}: expected a Camera, got {type(camera).__name__}")
     if gaussians.capacity == 0:
@@ -218,7 +205,7 @@ def _check_means(fn: str, gaussians: Gaussians) -> Gaussians:
         if bool(bad):
             raise ValueError(message)
         return gaussians
-    return eqx.tree_at(lambda g: g.means, gaussians, eqx.error_if(gaussians.means, bad, message))
+    return eqx.tree_at(lambda g: g.means, gaussians, error_if(gaussians.means, bad, message))
 
 
 def _output(image, overflow) -> RenderOutput:
@@ -237,20 +224,20 @@ def render(
     Complete by default: every tile's list is composited until its pixels end. A stacked camera
     renders a batch (vmap). Differentiable (custom VJP), jit- and vmap-able.
 
-    Arguments:
-        gaussians: the map (inactive slots never contribute). A NaN mean in an active slot is an
-            error, eagerly and inside a caller's ``jit`` (see :func:`raem_jax._checks.checked_jit`).
-        camera: one :class:`~raem_jax.camera.Camera`, or a stacked one for a batch of views.
-        tile_capacity: cap on every 16 x 16 tile's list length, for speed studies (``None``:
-            complete); ``overflow`` counts the tiles it truncated.
-        pair_capacity: static size of the tile lists (:func:`resolve_pair_capacity`'s rule):
-            exact when called eagerly; inside a caller's ``jit``/``vmap`` pass
-            :func:`pair_capacity` computed outside it, or a generous default is used.
+    **Arguments:**
 
-    Returns:
-        ``RenderOutput(rgb (..., h, w, 3), depth (..., h, w), silhouette (..., h, w), overflow)``
-        with ``depth = sum w_i z_i`` (not normalized) and ``overflow`` an int32 count (``()``,
-        or ``(C,)`` for a stacked camera).
+    - ``gaussians``: the map (inactive slots never contribute). A NaN mean in an active slot is an
+      error, eagerly and inside a caller's ``jit`` (see :func:`raem_jax._checks.checked_jit`).
+    - ``camera``: one :class:`~raem_jax.camera.Camera`, or a stacked one for a batch of views.
+    - ``tile_capacity``: cap on every 16 x 16 tile's list length, for speed studies (``None``:
+      complete); ``overflow`` counts the tiles it truncated.
+    - ``pair_capacity``: static size of the tile lists (:func:`resolve_pair_capacity`'s rule): exact
+      when called eagerly; inside a caller's ``jit``/``vmap`` pass :func:`pair_capacity` computed
+      outside it, or a generous default is used.
+
+    **Returns:** ``RenderOutput(rgb, depth, silhouette, overflow)``: ``rgb`` (..., h, w, 3),
+    ``depth`` and ``silhouette`` (..., h, w), with ``depth = sum w_i z_i`` (not normalized), and
+    ``overflow`` an int32 count (``()``, or ``(C,)`` for a stacked camera).
     """
     fn = "render"
     _check_render_args(fn, gaussians, camera, tile_capacity)
@@ -275,13 +262,13 @@ def render_rgbd(
     reverse pass. The color and depth, and their gradients, are bitwise those of :func:`render`
     (the silhouette's zero cotangent only ever added 0).
 
-    Arguments:
-        gaussians: the map.
-        camera: one unbatched :class:`~raem_jax.camera.Camera`.
-        pair_capacity: as for :func:`render`.
+    **Arguments:**
 
-    Returns:
-        ``(rgb (h, w, 3), depth (h, w), overflow)``, ``depth = sum w_i z_i``.
+    - ``gaussians``: the map.
+    - ``camera``: one unbatched :class:`~raem_jax.camera.Camera`.
+    - ``pair_capacity``: as for :func:`render`.
+
+    **Returns:** ``(rgb (h, w, 3), depth (h, w), overflow)``, ``depth = sum w_i z_i``.
     """
     fn = "render_rgbd"
     _check_render_args(fn, gaussians, camera, None)

@@ -27,9 +27,9 @@ import numpy as np
 import trimesh
 
 from .._checks import MissingFileError
-from . import geometry
-from .procedural import baked_shading
-from .scene import Scene
+from . import _geometry as geometry
+from ._procedural import baked_shading
+from ._scene import Scene
 
 __all__ = ["load_scene", "load_path", "up_rotation", "estimate_floor_height", "MissingFileError", "SceneFileError"]
 
@@ -161,17 +161,18 @@ def load_scene(
 ) -> Scene:
     """A :class:`Scene` from a user mesh file (meters after ``scale``, z up after ``up``).
 
-    Arguments:
-        path: the mesh file (``.obj``, ``.glb``/``.gltf``, ``.ply``, ``.stl``).
-        scale: factor from the file's units to meters.
-        up: the file's up axis (``"z"``, ``"y"``, ``"-y"``, ...), rotated to +z.
-        path_file: the robot's waypoints (CSV or JSON), in the same frame and units as the mesh.
-        floor_height: in world meters (after the transform); ``None``: estimated from the lowest
-            large horizontal surface.
-        name: the scene's name (default: the file's stem).
+    **Arguments:**
 
-    Returns:
-        A :class:`Scene` (mesh in meters, z up; without ``path_file`` an empty path, shape (0, 3)).
+    - ``path``: the mesh file (``.obj``, ``.glb``/``.gltf``, ``.ply``, ``.stl``).
+    - ``scale``: factor from the file's units to meters.
+    - ``up``: the file's up axis (``"z"``, ``"y"``, ``"-y"``, ...), rotated to +z.
+    - ``path_file``: the robot's waypoints (CSV or JSON), in the same frame and units as the mesh.
+    - ``floor_height``: in world meters (after the transform); ``None``: estimated from the lowest
+      large horizontal surface.
+    - ``name``: the scene's name (default: the file's stem).
+
+    **Returns:** a :class:`Scene` (mesh in meters, z up; without ``path_file`` an empty path, shape
+    (0, 3)).
 
     Raises :class:`MissingFileError` for a missing file and :class:`SceneFileError` (a
     ``ValueError``) for a corrupt mesh, a bad path file, or a waypoint under the floor or inside

@@ -38,16 +38,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import MissingFileError, atomic_write, check_number
+from .._toml import dump_config, load_config, read_toml
 from ..camera import Camera
-from ..config import dump_config, load_config, read_toml
 from ..frames import Frame, FrameLike, camera_from_dict, camera_to_dict
 from ..gaussians import MIN_CAPACITY, Gaussians
-from ..render import pair_capacity, render
-from .config import MappingConfig
-from .fitting import NonFiniteLoss, View, fit, window_views
-from .floor import floor_pixels
-from .initialize import densify_mask, unproject
-from .refine import superseded_by
+from ..rendering import pair_capacity, render
+from ._config import MappingConfig
+from ._fitting import NonFiniteLoss, View, fit, window_views
+from ._floor import floor_pixels
+from ._initialize import densify_mask, unproject
+from ._refine import superseded_by
 
 __all__ = ["Mapper", "MappingError", "MappingStep", "fit_views"]
 
@@ -132,16 +132,16 @@ class Mapper:
 
     **Arguments:**
 
-    - `config`: a :class:`MappingConfig` (defaults when None).
-    - `seed`: seeds the keyframe windows; the same frames, config and seed give bitwise the same map
-      on the CPU.
-    - `dtype`: the map's floating dtype (JAX's default float when None).
-    - `floor_height`: the floor's z in the world frame (m), as the scene gives it. Each new
+    - ``config``: a :class:`MappingConfig` (defaults when None).
+    - ``seed``: seeds the keyframe windows; the same frames, config and seed give bitwise the same
+      map on the CPU.
+    - ``dtype``: the map's floating dtype (JAX's default float when None).
+    - ``floor_height``: the floor's z in the world frame (m), as the scene gives it. Each new
       Gaussian is then labelled floor or not from the surface its pixel saw
       (:func:`~raem_jax.mapping.floor_pixels` with ``config.floor_tolerance`` and
-      ``config.floor_max_tilt_deg``; :attr:`Gaussians.floor`), and the risk leaves the labelled
-      ones out (:func:`raem_jax.risk.obstacle_mask`). None (the default), or
-      ``config.floor_labels = False``: no labels, for maps without a floor rule (aerial paths).
+      ``config.floor_max_tilt_deg``; :attr:`Gaussians.floor`), and the risk leaves the labelled ones
+      out (:func:`raem_jax.risk.obstacle_mask`). None (the default), or ``config.floor_labels =
+      False``: no labels, for maps without a floor rule (aerial paths).
     """
 
     def __init__(self, config: MappingConfig | None = None, seed: int = 0, *, dtype=None, floor_height: float | None = None):

@@ -26,7 +26,7 @@ from jaxtyping import Array, Int
 
 from .._backend import rounding_zero, spatial_argsort
 from .._checks import is_traced, pow2_ceil, pow2_floor
-from .stats import kappa_of, pair_avar
+from ._stats import kappa_of, pair_avar
 
 __all__ = ["path_risk_jit", "plan", "row_chunks", "spatial_order"]
 

@@ -92,18 +92,18 @@ def catalog(directory: str | Path | None = None) -> tuple[FurnitureModel, ...]:
     """The models of the furniture catalog, in manifest order.
 
     **Arguments:**
-        directory: the catalog folder (default :data:`CATALOG_DIR`, the vendored one).
 
-    **Returns:**
-        A tuple of :class:`FurnitureModel`. Raises :class:`FurnitureCatalogError` (one line) when
-        the manifest is missing or unreadable.
+    - ``directory``: the catalog folder (default :data:`CATALOG_DIR`, the vendored one).
+
+    **Returns:** a tuple of :class:`FurnitureModel`. Raises :class:`FurnitureCatalogError` (one
+    line) when the manifest is missing or unreadable.
     """
     return _catalog(Path(directory or CATALOG_DIR).resolve())
 
 
 @functools.lru_cache(maxsize=64)
 def _load(directory: Path, model_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from .load import load_scene
+    from ._load import load_scene
 
     by_id = {m.id: m for m in _catalog(directory)}
     if model_id not in by_id:
@@ -130,12 +130,12 @@ def load_model(model: str | FurnitureModel, directory: str | Path | None = None)
     """One furniture model in its own frame: meters, z up, front towards -y, footprint centered, base at z = 0.
 
     **Arguments:**
-        model: a model id (``"sofa2"``) or a :class:`FurnitureModel` of the catalog.
-        directory: the catalog folder (default :data:`CATALOG_DIR`).
 
-    **Returns:**
-        ``(vertices (V, 3) float64, faces (F, 3) int64, albedo (F, 3) uint8)``, read-only and cached.
-        Raises :class:`FurnitureCatalogError` (one line) for a missing or altered file.
+    - ``model``: a model id (``"sofa2"``) or a :class:`FurnitureModel` of the catalog.
+    - ``directory``: the catalog folder (default :data:`CATALOG_DIR`).
+
+    **Returns:** ``(vertices (V, 3) float64, faces (F, 3) int64, albedo (F, 3) uint8)``, read-only
+    and cached. Raises :class:`FurnitureCatalogError` (one line) for a missing or altered file.
     """
     model_id = model.id if isinstance(model, FurnitureModel) else model
     return _load(Path(directory or CATALOG_DIR).resolve(), model_id)

@@ -26,7 +26,7 @@ from jaxtyping import Bool
 
 from .._checks import check_number
 from ..frames import FrameLike
-from .quality import surface_normals, surface_points
+from ._quality import surface_normals, surface_points
 
 __all__ = ["floor_pixels"]
 
@@ -42,15 +42,14 @@ def floor_pixels(
 
     **Arguments:**
 
-    - `frame`: a view (z-depth with 0 = no hit, camera).
-    - `floor_height`: the floor's z in the world frame (m).
-    - `tolerance`: how far (m) the surface point may lie from ``floor_height``, either side.
-    - `max_tilt_deg`: the largest angle between the surface normal and straight up (+z).
+    - ``frame``: a view (z-depth with 0 = no hit, camera).
+    - ``floor_height``: the floor's z in the world frame (m).
+    - ``tolerance``: how far (m) the surface point may lie from ``floor_height``, either side.
+    - ``max_tilt_deg``: the largest angle between the surface normal and straight up (+z).
 
-    **Returns:**
-
-    An (h, w) boolean array: ``|x_z - floor_height| <= tolerance`` and ``n_z >= cos(max_tilt)``
-    with the normal turned towards the camera; False where the pixel has no depth or no normal.
+    **Returns:** an (h, w) boolean array: ``|x_z - floor_height| <= tolerance`` and
+    ``n_z >= cos(max_tilt)`` with the normal turned towards the camera; False where the pixel has no
+    depth or no normal.
     """
     fn = "floor_pixels"
     height = check_number(fn, "floor_height", floor_height)

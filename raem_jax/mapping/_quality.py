@@ -23,8 +23,8 @@ from jaxtyping import Bool, Float
 from .._checks import check_number
 from ..frames import FrameLike
 from ..gaussians import Gaussians
-from ..render import render
-from .initialize import back_project
+from ..rendering import render
+from ._initialize import back_project
 
 __all__ = ["ViewQuality", "surface_normals", "surface_points", "surface_sampling", "view_quality"]
 
@@ -57,17 +57,16 @@ def view_quality(
 
     **Arguments:**
 
-    - `gaussians`: the fitted map.
-    - `frame`: the captured view (rgb uint8, z-depth with 0 = no hit, camera).
-    - `where`: only these pixels (e.g. ``surface_sampling(...) >= 0.5``); all when None.
-    - `covered_only`: only pixels the map covers (rendered silhouette > 0.5), as for held-out views.
-    - `pair_capacity`: the render's pair table (:func:`raem_jax.render.render`).
+    - ``gaussians``: the fitted map.
+    - ``frame``: the captured view (rgb uint8, z-depth with 0 = no hit, camera).
+    - ``where``: only these pixels (e.g. ``surface_sampling(...) >= 0.5``); all when None.
+    - ``covered_only``: only pixels the map covers (rendered silhouette > 0.5), as for held-out
+      views.
+    - ``pair_capacity``: the render's pair table (:func:`raem_jax.rendering.render`).
 
-    **Returns:**
-
-    A :class:`ViewQuality`. Color counts on the selected pixels, depth (absolute, relative to the
-    observed depth, and of the expected depth) on those of them with observed depth. A mean over
-    no pixel is NaN, with its pixel count 0.
+    **Returns:** a :class:`ViewQuality`. Color counts on the selected pixels, depth (absolute,
+    relative to the observed depth, and of the expected depth) on those of them with observed depth.
+    A mean over no pixel is NaN, with its pixel count 0.
     """
     h, w = frame.depth.shape
     select = np.ones((h, w), bool) if where is None else np.asarray(where, bool)
@@ -163,10 +162,8 @@ def surface_sampling(
     seen at grazing angles) equals ``x``'s z-depth in ``t`` to within ``atol + rtol z`` (meters).
     The value is ``max_t |n . (x - c_t)| / |x - c_t|`` over the views that saw ``x``.
 
-    **Returns:**
-
-    An (h, w) float64 array in [0, 1]; 0 where no training view saw the point, where the pixel has
-    no depth, or where its normal is undefined (no valid neighbour on an axis).
+    **Returns:** an (h, w) float64 array in [0, 1]; 0 where no training view saw the point, where
+    the pixel has no depth, or where its normal is undefined (no valid neighbour on an axis).
     """
     for name, value in (("atol", atol), ("rtol", rtol)):
         check_number("surface_sampling", name, value, lo=0.0)

@@ -43,18 +43,16 @@ def unproject(
 
     **Arguments:**
 
-    - `rgb`: uint8 (scaled to [0, 1]) or float in [0, 1].
-    - `depth`: z-depth in meters; 0 (or non-finite) is invalid and never unprojected.
-    - `camera`: the view's camera (one, not a batch).
-    - `stride`: keep every ``stride``-th pixel in each axis; sigma grows with it.
-    - `mask`: only pixels where it is True (on the full-resolution grid).
-    - `capacity`: pad the result with inactive slots (``"bucket"``: the next capacity bucket).
-    - `floor`: the pixels that see the floor (:func:`~raem_jax.mapping.floor_pixels`); the
+    - ``rgb``: uint8 (scaled to [0, 1]) or float in [0, 1].
+    - ``depth``: z-depth in meters; 0 (or non-finite) is invalid and never unprojected.
+    - ``camera``: the view's camera (one, not a batch).
+    - ``stride``: keep every ``stride``-th pixel in each axis; sigma grows with it.
+    - ``mask``: only pixels where it is True (on the full-resolution grid).
+    - ``capacity``: pad the result with inactive slots (``"bucket"``: the next capacity bucket).
+    - ``floor``: the pixels that see the floor (:func:`~raem_jax.mapping.floor_pixels`); the
       Gaussians born there are labelled floor. None: the result carries no labels.
 
-    **Returns:**
-
-    The new :class:`~raem_jax.Gaussians`, in row-major pixel order.
+    **Returns:** the new :class:`~raem_jax.Gaussians`, in row-major pixel order.
     """
     rgb = np.asarray(rgb)
     depth = np.asarray(depth, dtype=np.float64)
