@@ -19,7 +19,7 @@ from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_
 from .candidates import sample_candidate_cameras
 from .fisher import accumulate, eig_scores, uncertainty_image, view_fisher_diagonal
 from .frames import Frame, read_frames, write_frames
-from .gaussians import MIN_CAPACITY, Gaussians, bucket_capacity
+from .gaussians import Gaussians, bucket_capacity
 from .groundtruth import RGBDRenderer, free_space, surface_distance
 from .mapping import Mapper, MappingConfig, MappingStep, fit_views
 from .metrics import closest_distance, path_w2, w2_normal
@@ -66,7 +66,6 @@ __all__ = [
     "surface_distance",
     # Gaussian maps and rendering
     "Gaussians",
-    "MIN_CAPACITY",
     "bucket_capacity",
     "load_ply",
     "save_ply",

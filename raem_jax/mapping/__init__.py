@@ -1,15 +1,17 @@
 """Scene fitting (SPEC 5), SplaTAM-style: initialization, densification, optimistix fitting, the ``Mapper``.
 
-- :mod:`~raem_jax.mapping._initialize`: new Gaussians from an RGB-D view (:func:`unproject`) and the
+- ``_initialize``: new Gaussians from an RGB-D view (:func:`unproject`) and the
   pixels a new view adds them at (:func:`densify_mask`);
-- :mod:`~raem_jax.mapping._fitting`: the window loss and the optimistix/Adam fit (:func:`fit`);
-- :mod:`~raem_jax.mapping._mapper`: :class:`Mapper`, one view at a time, saved and restored whole;
-- :mod:`~raem_jax.mapping._floor`: which pixels of a view see the floor (:func:`floor_pixels`),
+- ``_fitting``: the window loss and the optimistix/Adam fit (:func:`fit`);
+- ``_mapper``: :class:`Mapper`, one view at a time, saved and restored whole;
+- ``_floor``: which pixels of a view see the floor (:func:`floor_pixels`),
   the labels new Gaussians are born with;
-- :mod:`~raem_jax.mapping._refine`: the coarse Gaussians a finer view supersedes
+- ``_refine``: the coarse Gaussians a finer view supersedes
   (:func:`superseded_by`);
-- :mod:`~raem_jax.mapping._quality`: a fitted map against a view (:func:`view_quality`) and how
+- ``_quality``: a fitted map against a view (:func:`view_quality`) and how
   frontally the training views saw each pixel's surface (:func:`surface_sampling`).
+
+The public names are those of ``__all__``; the modules behind them are private.
 """
 
 from ._config import MappingConfig
