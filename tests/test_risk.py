@@ -426,7 +426,7 @@ def test_raem_pipeline_default_mask_nonempty_only_near_obstacles():
 
 # --------------------------------------------------------------------------- hypothesis properties
 
-_f = st.floats(0.0, 50.0, allow_nan=False)
+_f = st.floats(0.0, 50.0, allow_nan=False, allow_subnormal=False)  # XLA's CPU backend flushes subnormals to 0
 _s = st.floats(1e-6, 10.0, allow_nan=False)
 _e = st.floats(1e-4, 0.9999, allow_nan=False)
 _settings = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
