@@ -288,8 +288,8 @@ def _demo(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------ raem risk
 def _risk(args: argparse.Namespace) -> int:
     from .ply import load_ply
-    from .risk.validate import opacity_filter
-    from .scenes.load import load_path, up_rotation
+    from .risk._validate import opacity_filter
+    from .scenes import load_path, up_rotation
 
     _check_risk_args(args)
     if not (np.isfinite(args.scale) and args.scale > 0):

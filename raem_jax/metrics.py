@@ -16,9 +16,9 @@ from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints
 from .gaussians import Gaussians
-from .risk import map_arrays, path_risk
-from .risk.stats import stats_at_index
-from .risk.validate import as_dtype, check_mask, check_no_nan, check_sigma, float_dtype
+from .risk import EPS, map_arrays, path_risk
+from .risk._stats import stats_at_index
+from .risk._validate import as_dtype, check_mask, check_no_nan, check_sigma, float_dtype
 
 __all__ = ["w2_normal", "closest_distance", "path_w2"]
 
@@ -41,7 +41,7 @@ def closest_distance(
     waypoints: Waypoints,
     means: Gaussians | Means,
     sigmas_or_covariances: Spread | Float[ArrayLike, ""] | None = None,  # a scalar: eps, after a Gaussians
-    eps: ArrayLike = 0.1,
+    eps: ArrayLike = EPS,
     *,
     obstacle_mask: ObstacleMask | None = None,
     method: str = "auto",

@@ -42,10 +42,11 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from . import fisher, risk
-from ._checks import Waypoints, check_number, check_positive_int
+from ._checks import Waypoints, check_gaussians, check_number, check_positive_int
 from .camera import Camera
 from .gaussians import Gaussians
-from .render import FINE_TILE, ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
+from .rendering import ForwardContext, bin_tiles, forward_traversal, project, resolve_pair_capacity, tiles_to_image
+from .rendering._binning import FINE_TILE
 
 __all__ = [
     "BETA1",
@@ -75,10 +76,11 @@ __all__ = [
 
 
 
-#: The paper's defaults, one constant each: the AV@R level, RaEM's radius ``beta1 exp(-beta2 alpha)``,
-#: the uniform-radius ablation's radius (m), FisherRF's EIG prior (relative to J^T J) and the
-#: oracle's candidates per step.
-EPS, BETA1, BETA2, RADIUS, LAM, ORACLE_SUBSET = 0.1, 0.2, 1.0, 1.0, 0.1, 16
+#: The paper's defaults, one constant each: the AV@R level and RaEM's radius ``beta1 exp(-beta2 alpha)``
+#: (from :mod:`raem_jax.risk`), FisherRF's EIG prior relative to J^T J (from :mod:`raem_jax.fisher`),
+#: the uniform-radius ablation's radius (m) and the oracle's candidates per step.
+EPS, BETA1, BETA2, LAM = risk.EPS, risk.BETA1, risk.BETA2, fisher.LAM
+RADIUS, ORACLE_SUBSET = 1.0, 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -560,8 +562,7 @@ def select(
     ``mask_seen``: how many candidates see M(p) (None for an unmasked policy or an empty mask).
     """
     policy = get_policy(name)
-    if not isinstance(gaussians, Gaussians):
-        raise TypeError(f"select: expected Gaussians, got {type(gaussians).__name__}")
+    check_gaussians("select", gaussians)
     cams = fisher.as_stacked("select", candidates)
 
     mask = policy_mask(policy, gaussians, path, config)

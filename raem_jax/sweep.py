@@ -65,7 +65,7 @@ import traceback
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-from . import config as _config
+from . import _toml as _config
 from .experiment import ExperimentConfig, dump_experiment_config, load_experiment_config, run_experiment, stage1_key
 from .experiment.config import upgrade_record
 from .experiment.records import RunMetrics

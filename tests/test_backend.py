@@ -20,6 +20,12 @@ def test_spatial_argsort_equals_the_plain_argsort():
     np.testing.assert_array_equal(jax.jit(_backend.spatial_argsort)(codes), _backend.spatial_argsort_plain(codes))
 
 
+def test_spatial_argsort_breaks_ties_by_index_as_the_plain_argsort():
+    codes = jnp.asarray(np.random.default_rng(6).integers(0, 40, 5000).astype(np.uint32))  # many ties
+    np.testing.assert_array_equal(_backend.spatial_argsort(codes), _backend.spatial_argsort_plain(codes))
+    np.testing.assert_array_equal(_backend.spatial_argsort(codes), np.argsort(np.asarray(codes), kind="stable"))
+
+
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_run_chunks_equals_one_after_the_other(workers):
     call = lambda k: jnp.arange(4.0) * k  # noqa: E731
@@ -94,7 +100,7 @@ def test_fisher_strips_equal_the_whole_view():
 
     g = Gaussians.create(np.c_[rng.uniform(-1, 1, (40, 2)), rng.uniform(2.5, 3.5, 40)], 0.1, 0.6, rng.uniform(size=(40, 3)))
     cam = fisher.canonical_camera(look_at([0, 0, 0], [0, 0, 1], [0, -1, 0], width=32, height=32), g.dtype)
-    assert fisher.views.strips(cam, 2) is not None
+    assert fisher._views.strips(cam, 2) is not None
     split = fisher.view_fisher_diagonal(g, cam)
     whole = fisher._view_diagonal_jit(g, cam, 0.0, fisher.resolve_pair_capacity("t", g, cam, None), False)
     np.testing.assert_allclose(fisher.pack_parameters(split), whole, rtol=1e-10, atol=1e-12 * float(jnp.max(whole)))

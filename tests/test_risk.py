@@ -345,9 +345,9 @@ def test_path_risk_memory_is_bounded():
     """K = 1e3 by N = 1e6 compiles to a program whose buffers are far below one K x N array."""
     k, n = 1000, 1_000_000
     f32 = jnp.float32
-    plan = risk.search.plan(k, n, "pruned", None, 24)
+    plan = risk._search.plan(k, n, "pruned", None, 24)
     spec = jax.ShapeDtypeStruct
-    lowered = risk.search.path_risk_jit.lower(
+    lowered = risk._search.path_risk_jit.lower(
         spec((k, 3), f32), spec((n, 3), f32), (spec((n,), f32),), spec((n,), jnp.bool_), spec((), f32),
         spec((), f32), spec((n,), jnp.int32),
         aniso=False, method="pruned", block=plan[1], cand=plan[2], k_chunk=plan[3], n_chunk=0, samples=0,
@@ -426,7 +426,7 @@ def test_raem_pipeline_default_mask_nonempty_only_near_obstacles():
 
 # --------------------------------------------------------------------------- hypothesis properties
 
-_f = st.floats(0.0, 50.0, allow_nan=False)
+_f = st.floats(0.0, 50.0, allow_nan=False, allow_subnormal=False)  # XLA's CPU backend flushes subnormals to 0
 _s = st.floats(1e-6, 10.0, allow_nan=False)
 _e = st.floats(1e-4, 0.9999, allow_nan=False)
 _settings = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -623,3 +623,42 @@ def test_obstacle_mask_leaves_floor_labelled_gaussians_out_whatever_their_height
     height_only = np.asarray(risk.obstacle_mask(unlabelled, 0.0))
     assert (height_only & np.asarray(g.floor_bool)).sum() > 40  # the labels are what leaves those out
     np.testing.assert_array_equal(np.asarray(risk.obstacle_mask(means, 0.0)), z > 0.05)  # bare means: height alone
+
+
+def test_concrete_range_checks_agree_with_the_entrywise_ones():
+    """The checks on concrete arrays decide from the minimum and maximum: the same verdict as every entry's."""
+    from raem_jax.risk import _validate as validate
+
+    checks = [
+        (validate.check_finite, lambda a: ~np.isfinite(a)),
+        (validate.check_no_nan, lambda a: np.isnan(a) | (a == -np.inf)),
+        (validate.check_sigma, lambda a: ~np.isfinite(a) | (a < 0)),
+        (lambda fn, name, a: validate.check_mask(fn, name, a, a.shape[0]), lambda a: np.isnan(a)),
+        (lambda fn, name, a: validate.opacity_filter(fn, True, a, 0.0, a.shape[0], a.dtype), lambda a: ~((a >= 0) & (a <= 1))),
+    ]
+    rng = np.random.default_rng(12)
+    arrays = [np.zeros(0), np.array([-0.0, 0.0]), np.arange(5), np.array([True, False]), rng.uniform(0, 1, 9).astype(np.float32)]
+    for v in (np.nan, np.inf, -np.inf, -1.0, 2.0, -0.0):
+        for where in (0, 4, 8):
+            x = rng.uniform(0, 1, 9)
+            x[where] = v
+            arrays += [x, x.astype(np.float32)]
+    for check, bad in checks:
+        for a in arrays:
+            if a.dtype == bool and check is checks[3][0]:
+                continue  # a boolean mask is never checked for NaN
+            if np.any(bad(a)):
+                with pytest.raises(ValueError, match="^f: (x|opacities) "):
+                    check("f", "x", a)
+            else:
+                check("f", "x", a)
+
+
+def test_morton_codes_of_all_valid_centers_take_the_plain_bounds():
+    from raem_jax.risk import _search as search
+
+    m = jnp.asarray(np.random.default_rng(13).normal(size=(500, 3)).astype(np.float32))
+    valid = jnp.ones(500, bool)
+    plain = search._morton_codes(m, valid, all_valid=True)
+    np.testing.assert_array_equal(plain, search._morton_codes(m, valid))
+    np.testing.assert_array_equal(search.spatial_order(m, valid), jnp.argsort(plain).astype(jnp.int32))

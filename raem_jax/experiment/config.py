@@ -10,7 +10,7 @@ One TOML document per run, one table per part::
     [policy]      # name, stage1, modules and raem_jax.policies.PolicyConfig's fields; [policy.<name>]: a policy's own
     [evaluation]  # sigma_hat, plots
 
-:func:`load_experiment_config` reads it with :func:`raem_jax.config.load_config` (an unknown or
+:func:`load_experiment_config` reads it with :func:`raem_jax.load_config` (an unknown or
 mistyped key is an error naming it) and applies ``--set key=value`` overrides first.
 """
 
@@ -21,7 +21,7 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from .. import config as _config
+from .. import _toml as _config
 from ..candidates import AIMS, PITCH_DEG
 from ..mapping import MappingConfig
 from ..policies import Policy, PolicyConfig, get_policy, policy_names
@@ -266,7 +266,7 @@ def _policy_tables(table: Mapping) -> tuple[dict, tuple[Policy, ...]]:
 
 
 def dump_experiment_config(config: ExperimentConfig) -> str:
-    """TOML text of ``config``: :func:`raem_jax.config.dump_config` plus the ``[policy.<name>]`` table
+    """TOML text of ``config``: :func:`raem_jax.dump_config` plus the ``[policy.<name>]`` table
     of each policy the run uses that has parameters (:meth:`PolicySection.used`), after ``[policy]``."""
     text = _config.dump_config(config)
     pol = config.policy
@@ -365,7 +365,7 @@ def load_experiment_config(source=None, overrides: Sequence[str] = ()) -> Experi
 
     **Returns:** The config. A scene's ``mesh`` and ``path`` are made absolute, relative to the config
     file's folder (to the working directory for TOML text), so the run directory's
-    ``config.toml`` names the files that ran. Raises :class:`raem_jax.config.ConfigError`
+    ``config.toml`` names the files that ran. Raises :class:`raem_jax.ConfigError`
     naming the bad key or value.
     """
     table, params = _policy_tables(apply_overrides(_config.read_toml(source), overrides))

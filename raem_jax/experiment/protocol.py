@@ -400,7 +400,7 @@ def run_experiment(
       ``detail=`` within a phase (every mapping iteration).
 
     **Returns:** :class:`Results`. Raises ``ValueError`` (:class:`~raem_jax.experiment.rundir.RunDirError`,
-    :class:`~raem_jax.config.ConfigError`, scene errors) for bad input, before any work.
+    :class:`~raem_jax.ConfigError`, scene errors) for bad input, before any work.
     """
     if not isinstance(config, ExperimentConfig):
         raise TypeError(f"run_experiment: expected an ExperimentConfig, got {type(config).__name__}")

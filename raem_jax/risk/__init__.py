@@ -28,9 +28,10 @@ Choices the SPEC leaves open, made here:
   propagates (AV@R +inf, level-set risk 0, masking radius 0); NaN and -inf are errors.
 * **Level-set cutoff** d_s defaults to 0.5 m (the paper gives none).
 
-The package: :mod:`.validate` (the eager argument checks, shared with :mod:`raem_jax.metrics`),
-:mod:`.stats` (signed-distance statistics per pair), :mod:`.search` (the exact pruned search for
-the minimum over Gaussians and its brute-force twin), and this module's public functions.
+The package: ``_validate`` (the eager argument checks, shared with :mod:`raem_jax.metrics`),
+``_stats`` (signed-distance statistics per pair), ``_search`` (the exact pruned search for the
+minimum over Gaussians and its brute-force twin), and this module's public functions
+(``__all__``).
 
 **Gaussians in, covariances kept.** :func:`path_risk`, :func:`environment_mask` and
 :func:`raem_jax.metrics.closest_distance` take a :class:`~raem_jax.gaussians.Gaussians` in place
@@ -54,10 +55,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from .._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints, check_positive_int, pow2_ceil, pow2_floor
 from ..gaussians import Gaussians
-from . import search, stats, validate
-from .search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
-from .stats import distance_stats, gaussian_params, kappa_of
-from .validate import (
+from ._search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
+from ._stats import distance_stats, gaussian_params, kappa_of
+from ._validate import (
     as_dtype,
     check_eps,
     check_finite,
@@ -73,6 +73,9 @@ from .validate import (
 )
 
 __all__ = [
+    "BETA1",
+    "BETA2",
+    "EPS",
     "avar",
     "distance_stats",
     "environment_mask",
@@ -84,17 +87,17 @@ __all__ = [
     "masking_radius",
     "obstacle_mask",
     "path_risk",
-    "search",
-    "stats",
-    "validate",
     "value_at_risk",
 ]
+
+#: The paper's defaults: the AV@R confidence level, and RaEM's radius ``beta1 exp(-beta2 alpha)``.
+EPS, BETA1, BETA2 = 0.1, 0.2, 1.0
 
 
 # --------------------------------------------------------------------------- elementwise risk
 
 
-def kappa(eps: Numbers = 0.1) -> Float[Array, "..."]:
+def kappa(eps: Numbers = EPS) -> Float[Array, "..."]:
     """AV@R multiplier kappa_eps = 1 / (sqrt(2 pi) eps exp(iota^2)), iota = erfinv(2 eps - 1)."""
     e = check_eps("kappa", eps)
     return kappa_of(as_dtype(e, float_dtype(e)))
@@ -108,19 +111,19 @@ def _mu_sigma_eps(fn, mu, sigma, eps, *extra):
     return as_dtype(mu, dt), as_dtype(sigma, dt), as_dtype(e, dt), dt
 
 
-def value_at_risk(mu: Numbers, sigma: Numbers, eps: Numbers = 0.1) -> Float[Array, "..."]:
+def value_at_risk(mu: Numbers, sigma: Numbers, eps: Numbers = EPS) -> Float[Array, "..."]:
     """Lower-tail VaR_eps(d) = mu + sqrt(2) sigma erfinv(2 eps - 1) of d ~ N(mu, sigma^2)."""
     mu, sigma, e, _ = _mu_sigma_eps("value_at_risk", mu, sigma, eps)
     return mu + sigma * ndtri(e)
 
 
-def avar(mu: Numbers, sigma: Numbers, eps: Numbers = 0.1) -> Float[Array, "..."]:
+def avar(mu: Numbers, sigma: Numbers, eps: Numbers = EPS) -> Float[Array, "..."]:
     """AV@R_eps(d) = E[d | d < VaR_eps(d)] = mu - kappa_eps sigma of d ~ N(mu, sigma^2)."""
     mu, sigma, e, _ = _mu_sigma_eps("avar", mu, sigma, eps)
     return mu - kappa_of(e) * sigma
 
 
-def levelset_risk(mu: Numbers, sigma: Numbers, eps: Numbers = 0.1, d_s: Numbers = 0.5) -> Float[Array, "..."]:
+def levelset_risk(mu: Numbers, sigma: Numbers, eps: Numbers = EPS, d_s: Numbers = 0.5) -> Float[Array, "..."]:
     """Level-set risk A: 0 if a >= d_s, d_s / a - 1 if 0 < a < d_s, +inf if a <= 0 (a = AV@R)."""
     fn = "levelset_risk"
     ds = check_values(fn, "d_s", real_array(fn, "d_s", d_s), lambda xp, a: ~(xp.isfinite(a) & (a > 0)), "must be positive and finite")
@@ -175,7 +178,7 @@ def path_risk(
     waypoints: Waypoints,
     means: Gaussians | Means,
     sigmas_or_covariances: Spread | Float[ArrayLike, ""] | None = None,  # a scalar: eps, after a Gaussians
-    eps: ArrayLike = 0.1,
+    eps: ArrayLike = EPS,
     *,
     obstacle_mask: ObstacleMask | None = None,
     robot_radius: ArrayLike = 0.0,
@@ -191,27 +194,27 @@ def path_risk(
     Ties go to the lowest index; with no obstacle Gaussian left alpha_k = +inf and the index is -1.
     Inputs are validated eagerly (a one-line ``ValueError`` naming the argument).
 
-    Arguments:
-        waypoints: the path, (K, 3) meters.
-        means: a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic, its
-            sigmas otherwise, its opacities for ``min_opacity``), or the centers (N, 3).
-        sigmas_or_covariances: with bare means, the sigmas (N,) or covariances (N, 3, 3); with a
-            Gaussians, omit it (a scalar here is read as ``eps``: ``path_risk(path, g, 0.1)``).
-        eps: AV@R confidence level in (0, 1).
-        obstacle_mask: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`); a
-            Gaussians' inactive slots never are, with or without it.
-        robot_radius: subtracted from alpha (>= 0).
-        opacities: (N,) for ``min_opacity`` (taken from a Gaussians when omitted).
-        min_opacity: Gaussians below this opacity are not obstacles (0: off).
-        segment_samples: points added inside each segment (module docstring).
-        method: "pruned" (exact block search), "brute" (chunked double loop) or "auto" (brute
-            force up to 2^20 pairs); the result is the same.
-        block_size: block size of the pruned search (speed only).
-        candidate_blocks: blocks evaluated per round of the pruned search (speed only).
+    **Arguments:**
 
-    Returns:
-        ``(alpha, index)``: alpha_k (K,) in the dtype of the inputs and the index (K,) int32 of
-        the AV@R-closest Gaussian (-1 where there is none).
+    - ``waypoints``: the path, (K, 3) meters.
+    - ``means``: a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic, its
+      sigmas otherwise, its opacities for ``min_opacity``), or the centers (N, 3).
+    - ``sigmas_or_covariances``: with bare means, the sigmas (N,) or covariances (N, 3, 3); with a
+      Gaussians, omit it (a scalar here is read as ``eps``: ``path_risk(path, g, 0.1)``).
+    - ``eps``: AV@R confidence level in (0, 1).
+    - ``obstacle_mask``: bool (N,): only these Gaussians are obstacles (:func:`obstacle_mask`); a
+      Gaussians' inactive slots never are, with or without it.
+    - ``robot_radius``: subtracted from alpha (>= 0).
+    - ``opacities``: (N,) for ``min_opacity`` (taken from a Gaussians when omitted).
+    - ``min_opacity``: Gaussians below this opacity are not obstacles (0: off).
+    - ``segment_samples``: points added inside each segment (module docstring).
+    - ``method``: "pruned" (exact block search), "brute" (chunked double loop) or "auto" (brute
+      force up to 2^20 pairs); the result is the same.
+    - ``block_size``: block size of the pruned search (speed only).
+    - ``candidate_blocks``: blocks evaluated per round of the pruned search (speed only).
+
+    **Returns:** ``(alpha, index)``: alpha_k (K,) in the dtype of the inputs and the index (K,)
+    int32 of the AV@R-closest Gaussian (-1 where there is none).
     """
     fn = "path_risk"
     active = means.active_bool if isinstance(means, Gaussians) else None
@@ -272,15 +275,13 @@ def obstacle_mask(
 
     **Arguments:**
 
-    - `gaussians_or_means`: a :class:`Gaussians` (its active mask, opacities and floor labels
-      are read) or bare (N, 3) means (all active, unlabelled; ``min_opacity`` must then be 0).
-    - `floor_height`: the floor's z (m), or None for no floor rule.
-    - `margin`: how far above the floor a center still counts as floor (m, >= 0).
-    - `min_opacity`: the least opacity of an obstacle.
+    - ``gaussians_or_means``: a :class:`Gaussians` (its active mask, opacities and floor labels are
+      read) or bare (N, 3) means (all active, unlabelled; ``min_opacity`` must then be 0).
+    - ``floor_height``: the floor's z (m), or None for no floor rule.
+    - ``margin``: how far above the floor a center still counts as floor (m, >= 0).
+    - ``min_opacity``: the least opacity of an obstacle.
 
-    **Returns:**
-
-    A boolean (N,) mask.
+    **Returns:** a boolean (N,) mask.
     """
     fn = "obstacle_mask"
     labels = None
@@ -303,7 +304,7 @@ def obstacle_mask(
     return keep if labels is None else keep & ~labels
 
 
-def masking_radius(alpha: Real[ArrayLike, "*k"] | NestedList, beta1: ArrayLike = 0.2, beta2: ArrayLike = 1.0) -> Float[Array, "*k"]:
+def masking_radius(alpha: Real[ArrayLike, "*k"] | NestedList, beta1: ArrayLike = BETA1, beta2: ArrayLike = BETA2) -> Float[Array, "*k"]:
     """RaEM masking radius r_mask(k) = beta_1 exp(-beta_2 alpha_k); alpha_k = +inf gives 0.
 
     beta_1 > 0 and beta_2 >= 0 (beta_2 = 0 is the uniform radius beta_1).
