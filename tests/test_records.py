@@ -18,7 +18,7 @@ COMMITTED = sorted(p.parent for p in (ROOT / "results").glob("*/*/metrics.json")
 def _same(written: dict, read: dict) -> None:
     """``written`` holds ``read``'s keys in its order with its values; a key older records lack is None."""
     assert [k for k in written if k in read] == list(read)
-    assert json.dumps({k: written[k] for k in read}) == json.dumps(read)
+    assert rundir.dumps({k: written[k] for k in read}) == rundir.dumps(read)  # the writer spells -inf "-inf"
     assert all(written[k] is None for k in set(written) - set(read))
 
 
