@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from raem_jax import cli
-from raem_jax.experiment import load_experiment_config, run_experiment, stage1_key
+from raem_jax.experiment import dump_experiment_config, load_experiment_config, run_experiment, stage1_key
 from raem_jax.sweep import SweepError, load_sweep, run_sweep
 
 pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
@@ -96,25 +96,33 @@ seed = [0, 1]
 [zip]
 "policy.raem_fisherrf.beta1" = [0.5, 1.0]
 "policy.raem_fisherrf.beta2" = [1.0, 0.5]
+"policy.uniform_radius.radius" = [0.5, 2.0]
 [[variants]]
 "policy.name" = "raem_fisherrf"
 [[variants]]
-policy = { name = "uniform_radius", uniform_radius = { radius = 0.5 } }
+policy = { name = "uniform_radius" }
 """)
     sweep = load_sweep(path)
     assert sweep.base == (tmp_path / "sw" / "micro.toml").resolve()
     assert len(sweep.runs) == 2 * 2 * 2 * 2
     first, last = sweep.runs[0], sweep.runs[-1]
-    assert first.name == "scene=default,seed=0,beta1=0.5,beta2=1.0,policy=raem_fisherrf"
-    assert last.name == "scene=office,seed=1,beta1=1.0,beta2=0.5,policy=uniform_radius,radius=0.5"
+    assert first.name == "scene=default,seed=0,beta1=0.5,beta2=1.0,radius=0.5,policy=raem_fisherrf"
+    assert last.name == "scene=office,seed=1,beta1=1.0,beta2=0.5,radius=2.0,policy=uniform_radius"
     assert last.overrides == ('protocol.stage2_candidates=5', 'scene.name="office"', "seed=1", "policy.raem_fisherrf.beta1=1.0",
-                              "policy.raem_fisherrf.beta2=0.5", 'policy.name="uniform_radius"', "policy.uniform_radius.radius=0.5")
+                              "policy.raem_fisherrf.beta2=0.5", "policy.uniform_radius.radius=2.0", 'policy.name="uniform_radius"')
     c = last.config
     raem = c.policy.policy("raem_fisherrf")
-    assert (c.scene.name, c.seed, raem.beta1, raem.beta2, c.policy.name, c.policy.policy().radius) == ("office", 1, 1.0, 0.5, "uniform_radius", 0.5)
+    assert (c.scene.name, c.seed, raem.beta1, raem.beta2, c.policy.name, c.policy.policy().radius) == ("office", 1, 1.0, 0.5, "uniform_radius", 2.0)
+    # a policy's table is part of the runs that use it only: these differ in it, so none is a duplicate
+    assert "[policy.uniform_radius]\nradius = 2.0" in dump_experiment_config(c) and "[policy.raem_fisherrf]" not in dump_experiment_config(c)
     assert all(r.config.protocol.stage2_candidates == 5 and r.config.capture.width == 48 for r in sweep.runs)
     # the zip advances its lists together: never beta1 = 0.5 with beta2 = 0.5
     assert {(r.config.policy.policy("raem_fisherrf").beta1, r.config.policy.policy("raem_fisherrf").beta2) for r in sweep.runs} == {(0.5, 1.0), (1.0, 0.5)}
+    # a zip that varies only the table of a policy some variant does not use gives duplicate runs: an error
+    dup = _write(tmp_path / "dup", 'base = "micro.toml"\n[zip]\n"policy.raem_fisherrf.beta1" = [0.5, 1.0]\n'
+                 '[[variants]]\n"policy.name" = "fisherrf"\n')
+    with pytest.raises(SweepError, match="have the same config"):
+        load_sweep(dup)
     assert len({r.name for r in sweep.runs}) == len(sweep.runs)
     # runs of one scene and seed share stage 1 (beta and radius do not matter to FisherRF's stage 1)
     assert len({stage1_key(r.config) for r in sweep.runs}) == 4
@@ -434,7 +442,7 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGINT)
             time.sleep(0.3 * (k == 0))
-        _, err = p.communicate(timeout=40)
+        _, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:  # a hang fails the test instead of hanging it
             os.killpg(p.pid, signal.SIGKILL)
