@@ -1,4 +1,4 @@
-"""The Gaussian scene (SPEC 3): 3D Gaussians with a fixed capacity and an active mask.
+"""The Gaussian scene: 3D Gaussians with a fixed capacity and an active mask.
 
 Arrays have a capacity (a few large buckets: powers of two from :data:`MIN_CAPACITY`) so that
 jit-compiled code is not retraced every time Gaussians are added. ``active`` is a float 0/1 leaf

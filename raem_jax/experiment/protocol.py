@@ -390,7 +390,7 @@ def run_experiment(
     **Arguments:**
 
     - ``config``: the experiment.
-    - ``out_dir``: the run directory (SPEC 11). An earlier run of the same config there is resumed
+    - ``out_dir``: the run directory. An earlier run of the same config there is resumed
       after its last finished step; a run of another config is an error unless ``force``.
     - ``force``: start afresh on a run directory of another config, or on an earlier run that cannot
       resume (its ``config.toml``, step log or saved mapper state cannot be read).

@@ -1,4 +1,4 @@
-"""The mapping's settings (SPEC 5) as a frozen dataclass that :func:`raem_jax.load_config` reads."""
+"""The mapping's settings as a frozen dataclass that :func:`raem_jax.load_config` reads."""
 
 from __future__ import annotations
 
