@@ -426,7 +426,7 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
     quick = ROOT / "experiments" / "configs" / "quick.toml"
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(f'base = "{quick}"\n[set]\n"protocol.stage1_views" = 1\n"protocol.stage2_views" = 0\n'
-                     '"protocol.stage1_candidates" = 4\n"mapping.iterations" = 2\n"evaluation.plots" = false\n[[variants]]\n')
+                     '"protocol.stage1_candidates" = 4\n"mapping.iterations" = 30\n"evaluation.plots" = false\n[[variants]]\n')
     out = tmp_path / "out"
     steps = out / "base" / "steps.jsonl"
     env = dict(os.environ, PYOPENGL_PLATFORM="egl")
