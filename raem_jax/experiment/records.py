@@ -38,13 +38,16 @@ def _floats(value, annotation: str):
     return value
 
 
+def _check_keys(d: Mapping, known, required, what: str) -> None:
+    """A ValueError naming the keys of ``d`` that are not ``known``, or the ``required`` ones it lacks."""
+    for problem, keys in (("unknown", sorted(set(d) - set(known))), ("missing", [k for k in required if d.get(k) is None])):
+        if keys:
+            raise ValueError(f"{what}: {problem} key{'s' if len(keys) > 1 else ''} {', '.join(map(repr, keys))}")
+
+
 def _from_dict(cls, d: Mapping, what: str):
-    unknown = sorted(set(d) - set(_fields(cls)))
-    if unknown:
-        raise ValueError(f"{what}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}")
-    missing = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING and d.get(f.name) is None]
-    if missing:
-        raise ValueError(f"{what}: missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}")
+    required = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
+    _check_keys(d, _fields(cls), required, what)
     return cls(**{f.name: _floats(d.get(f.name), str(f.type)) for f in dataclasses.fields(cls)})
 
 
@@ -128,12 +131,7 @@ class StepRecord:
         """The record of one ``steps.jsonl`` object (:meth:`to_dict`); a ValueError names an unknown key."""
         sel_keys, ev_keys = set(_fields(SelectionRecord)), set(_fields(Evaluation))
         own = {"step", "stage", "policy", "chosen_poses", "mapping", "wall_s", "reused_from"}
-        unknown = sorted(set(d) - sel_keys - ev_keys - own)
-        if unknown:
-            raise ValueError(f"step record: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}")
-        missing = [k for k in ("step", "stage", "chosen_poses", "mapping", "wall_s") if d.get(k) is None]
-        if missing:
-            raise ValueError(f"step record: missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}")
+        _check_keys(d, sel_keys | ev_keys | own, ("step", "stage", "chosen_poses", "mapping", "wall_s"), "step record")
         sel = {f.name: _floats(d[f.name], str(f.type)) for f in dataclasses.fields(SelectionRecord) if f.name in d}
         return cls(
             step=d.get("step"), stage=d.get("stage"), policy=d.get("policy"), chosen_poses=d.get("chosen_poses"),

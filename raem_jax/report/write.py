@@ -182,7 +182,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     ok, notes = usable_runs(runs)
     scenes = scenes_of(ok)
-    tables = _write_tables(out, runs)
+    tables = _write_tables(out, runs, scenes)
     plots = _write_plots(out, ok, scenes)
     md = _markdown(dirs, runs, ok, notes, scenes, tables, plots)
     md += _environment_md(out, ok)
@@ -192,14 +192,13 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     return report
 
 
-def _write_tables(out: Path, runs) -> dict:
+def _write_tables(out: Path, runs, scenes) -> dict:
     """Write ``table1``/``table2`` (CSV, Markdown) and ``runs.csv``; returns the Markdown tables and the stage-2 rows."""
     t1, t2, s2 = table1(runs), table2(runs), stage2_table(runs)
-    ok, _ = usable_runs(runs)
     _write_text(out / "table1.csv", _table1_csv(t1))
     _write_text(out / "table2.csv", _table2_csv(t2))
     t1_md = "\n\n".join(f"**{m}**\n\n{_table1_md(t1, m)}" for m in METRICS)
-    t2_md = _table2_md(t2, scenes_of(ok))
+    t2_md = _table2_md(t2, scenes)
     _write_text(out / "table1.md", t1_md + "\n")
     _write_text(out / "table2.md", t2_md + "\n")
     _write_text(out / "runs.csv", _csv(("run", "status", "scene", "column", "seed", "w2_mean", "w2_joint", "error"), [
