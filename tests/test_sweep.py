@@ -419,6 +419,12 @@ def test_a_sweep_file_that_is_a_directory(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------ Ctrl-C
+def _terminal_sigint() -> None:
+    """In the child: Ctrl-C as a terminal gives it (default action, unblocked), whatever the test process inherited."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
     """`raem sweep` in its own process group (a terminal's), sent Ctrl-C twice 0.3 s apart while its
     worker runs step 1: exit status 130, no traceback, no temporary file, no process left; the
@@ -431,7 +437,8 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
     steps = out / "base" / "steps.jsonl"
     env = dict(os.environ, PYOPENGL_PLATFORM="egl")
     p = subprocess.Popen([sys.executable, "-m", "raem_jax.cli", "sweep", str(sweep), "--out", str(out)], cwd=ROOT, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=_terminal_sigint)
     try:
         deadline = time.monotonic() + 150
         while not steps.is_file() and p.poll() is None and time.monotonic() < deadline:
