@@ -340,7 +340,8 @@ def _sweep(args: argparse.Namespace) -> int:
     _check_out(out)
     bar = Progress(label=f"raem sweep {out}", unit="run")
     try:
-        rows = run_sweep(sweep, out, backend=args.backend, jobs=args.jobs, address=args.address, force=args.force, progress=bar)
+        rows = run_sweep(sweep, out, backend=args.backend, jobs=args.jobs, address=args.address, force=args.force,
+                         compile_cache=not args.no_compile_cache, progress=bar)
     finally:
         bar.close()
     width = max(len(r["run"]) for r in rows)
@@ -433,6 +434,8 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("--address", metavar="ADDRESS", help="(ray) the cluster to connect to, e.g. ray://head:10001 (default: a local Ray instance)")
     sweep.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
     sweep.add_argument("--force", action="store_true", help="start afresh a run directory that holds a run of another config")
+    sweep.add_argument("--no-compile-cache", action="store_true",
+                       help="compile every run afresh (default: the runs share JAX's persistent compilation cache in DIR/.jax_cache)")
     sweep.set_defaults(func=_sweep)
 
     report = sub.add_parser("report", help="Tables I and II with confidence intervals, and plots, from sweep or run directories",

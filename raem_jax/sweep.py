@@ -43,6 +43,12 @@ Backends: ``"local"``, a process pool of ``jobs`` workers (``spawn``: JAX is not
 ``"ray"``, ``ray.remote`` tasks on the cluster at ``address`` or on a local Ray instance (the
 optional extra ``raem_jax[ray]``). Workers run with the caller's ``jax_enable_x64``; runs are
 deterministic on the CPU, so both backends give bitwise the same metrics.
+
+The runs of a sweep share their array shapes, so they share compiled code: the sweep's own workers
+(the local pool's processes, Ray's tasks) keep JAX's persistent compilation cache in
+``out_dir/.jax_cache`` (``compile_cache``; off with ``False``), so that a run compiles only what no
+earlier run of the sweep, or of an earlier sweep into the same folder, has compiled. A cached
+executable is the one the compiler made, so the metrics stay bitwise the same.
 """
 
 from __future__ import annotations
@@ -75,6 +81,10 @@ __all__ = ["Sweep", "SweepError", "SweepRun", "load_sweep", "run_sweep"]
 
 #: The summary files a sweep writes into its output directory.
 SUMMARY_JSON, SUMMARY_CSV, ERRORS_DIR = "sweep.json", "sweep.csv", "errors"
+#: the sweep's persistent compilation cache, under its output directory
+COMPILE_CACHE_DIR = ".jax_cache"
+#: compiles shorter than this [s] are not cached (JAX's default, 1 s, would leave out most of a run's)
+COMPILE_CACHE_MIN_S = 0.2
 BACKENDS = ("local", "ray")
 #: Columns of ``sweep.csv``.
 CSV_COLUMNS = (
@@ -254,7 +264,8 @@ def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
     """Run one task in a worker (process pool or Ray); never raises for a failing run.
 
     ``task``: ``name``, ``config`` (TOML text), ``out``, ``stage1_from`` (a path or None), ``force``,
-    ``x64`` (the caller's ``jax_enable_x64``, or None); ``progress``: the run's progress callback.
+    ``x64`` (the caller's ``jax_enable_x64``, or None), ``compile_cache`` (the persistent compilation
+    cache's folder, or None: this process's own setting); ``progress``: the run's progress callback.
     Returns the summary row's run fields, or ``status = "failed"`` with ``error`` (one line) and
     ``traceback``.
     """
@@ -264,6 +275,8 @@ def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
             import jax
 
             jax.config.update("jax_enable_x64", bool(task["x64"]))
+        if task.get("compile_cache"):
+            _use_compile_cache(task["compile_cache"])
         config = load_experiment_config(tomllib.loads(task["config"]))
         results = run_experiment(config, task["out"], force=task["force"], stage1_from=task["stage1_from"], progress=progress)
         return {"status": "ok", **_metrics_fields(results.metrics), "wall_s": time.perf_counter() - t0}
@@ -274,6 +287,18 @@ def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
             "traceback": traceback.format_exc(),
             "wall_s": time.perf_counter() - t0,
         }
+
+
+def _use_compile_cache(folder: str) -> None:
+    """Keep this process's compiled executables in ``folder`` (JAX's persistent compilation cache).
+
+    It takes effect where the process has not compiled yet (a fresh pool worker or Ray worker):
+    JAX opens its cache once, at the first compile.
+    """
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_S)
 
 
 def _execute_in_pool(task: dict) -> dict:
@@ -486,6 +511,7 @@ def run_sweep(
     address: str | None = None,
     force: bool = False,
     executor: concurrent.futures.Executor | None = None,
+    compile_cache: bool | str | os.PathLike = True,
     progress: Callable[..., None] | None = None,
 ) -> list[dict]:
     """Run every run of ``sweep`` into ``out_dir/<run name>/``, skipping finished runs.
@@ -501,7 +527,10 @@ def run_sweep(
     - ``force``: passed to :func:`~raem_jax.experiment.run_experiment`: a run directory holding a
       run of another config is started afresh instead of failing.
     - ``executor``: a ``concurrent.futures`` executor to submit to instead of a fresh pool
-      (``local`` only; e.g. to keep compiled workers warm across sweeps).
+      (``local`` only; e.g. to keep compiled workers warm across sweeps). Its processes keep their
+      own compilation settings: ``compile_cache`` applies to the sweep's own workers.
+    - ``compile_cache``: where the sweep's workers keep JAX's persistent compilation cache: True
+      (the default) ``out_dir/.jax_cache``, a folder, or False (off).
     - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
 
     **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
@@ -511,6 +540,12 @@ def run_sweep(
     before any run.
     """
     sweep = _checked(sweep, backend, jobs, address, executor)
+    if not isinstance(compile_cache, (bool, str, os.PathLike)):
+        raise SweepError(f"compile_cache must be True, False or a folder, got {compile_cache!r}")
+    if executor is not None and not isinstance(compile_cache, bool):
+        raise SweepError("compile_cache applies to the sweep's own workers, not to a given executor")
+    if not isinstance(compile_cache, bool) and Path(compile_cache).exists() and not Path(compile_cache).is_dir():
+        raise SweepError(f"compile_cache {compile_cache} exists and is not a directory")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise SweepError(f"output {out} exists and is not a directory")
@@ -524,8 +559,11 @@ def run_sweep(
     x64 = None
     if "jax" in sys.modules:
         x64 = bool(sys.modules["jax"].config.jax_enable_x64)
+    cache = None
+    if compile_cache is not False and executor is None:
+        cache = str((out / COMPILE_CACHE_DIR if compile_cache is True else Path(compile_cache)).resolve())
     be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
-    _schedule(plan, be, jobs, force, x64, progress)
+    _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
     plan.write_summary()
     return plan.ordered_rows()
 
@@ -593,19 +631,20 @@ class _Plan:
         atomic_write_text(self.out / SUMMARY_CSV, _csv_text(ordered))
 
 
-def _schedule(plan: _Plan, be, jobs: int, force: bool, x64, progress) -> None:
+def _schedule(plan: _Plan, be, jobs: int, force: bool, settings: dict, progress) -> None:
     """Run the plan's pending runs on the backend ``be``, at most ``jobs`` at once, a group's stage 1 first.
 
     The first run of a group without a stage-1 source runs alone; once it has finished stage 1 the
     group's other runs start from it, ahead of later groups' runs (so that a sweep stopped part
     way holds whole groups). Interrupted, it stops the running runs (they resume on a rerun).
+    ``settings``: the workers' JAX settings (``x64``, ``compile_cache``) that every task carries.
     """
     out, rows, texts = plan.out, plan.rows, plan.texts
     total, done = len(plan.sweep.runs), plan.finished_earlier
 
     def task(run: SweepRun, stage1_from: str | None) -> dict:
         return {"name": run.name, "config": texts[run.name], "out": str(out / run.name),
-                "stage1_from": str(out / stage1_from) if stage1_from else None, "force": force, "x64": x64}  # fmt: skip
+                "stage1_from": str(out / stage1_from) if stage1_from else None, "force": force, **settings}  # fmt: skip
 
     ready: list[tuple[SweepRun, str | None]] = []  # (run, stage-1 source run name)
     waiting: dict[str, list[SweepRun]] = {}  # a running leader's name -> its group's other runs

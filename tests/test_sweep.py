@@ -171,7 +171,9 @@ def test_sweep_errors_name_the_problem(tmp_path, text, match):
 def test_run_sweep_argument_errors(tmp_path):
     path = _write(tmp_path / "sw", TWO_RUNS)
     for kwargs, match in (({"backend": "slurm"}, "backend must be one of"), ({"jobs": 0}, "jobs must be a positive"),
-                          ({"address": "x:1"}, "ray backend only")):
+                          ({"address": "x:1"}, "ray backend only"),
+                          ({"compile_cache": path}, "is not a directory"),
+                          ({"compile_cache": tmp_path, "executor": concurrent.futures.ThreadPoolExecutor(1)}, "own workers")):
         with pytest.raises(SweepError, match=match):
             run_sweep(path, tmp_path / "out", **kwargs)
     assert not (tmp_path / "out").exists()
@@ -277,9 +279,18 @@ def _same_run(rows, ref_rows, out, ref_out):
 
 
 def test_process_pool_gives_the_in_process_metrics(one_run, tmp_path):
+    """The spawn pool gives this process's metrics; it keeps its compiled code in ``out/.jax_cache``,
+    and a fresh pool given that cache compiles nothing new and gives the same metrics again."""
     path, here, ref = one_run
     rows = run_sweep(path, tmp_path / "pool", backend="local", jobs=1)  # its own spawn pool
     _same_run(rows, ref, tmp_path / "pool", here)
+    cache = tmp_path / "pool" / ".jax_cache"
+    entries = sorted(os.listdir(cache))
+    assert len(entries) >= 5, entries
+    rows = run_sweep(path, tmp_path / "warm", backend="local", jobs=1, compile_cache=cache)
+    _same_run(rows, ref, tmp_path / "warm", here)
+    assert sorted(os.listdir(cache)) == entries  # every compile was found in the cache
+    assert not (tmp_path / "warm" / ".jax_cache").exists()
 
 
 def test_ray_backend_gives_the_local_metrics(one_run, tmp_path):
