@@ -13,8 +13,8 @@ from raem_jax.candidates import sample_candidate_cameras
 from raem_jax.groundtruth import RGBDRenderer, free_space, supported, surface_distance
 from raem_jax.scenes import _geometry as geometry
 
-MESHES = Path(__file__).resolve().parents[1] / ".." / "shared" / "meshes"
-needs_meshes = pytest.mark.skipif(not MESHES.is_dir(), reason=f"real meshes not found at {MESHES}")
+#: Three small real meshes vendored from pybullet_data (zlib license: tests/data/meshes/LICENSE).
+MESHES = Path(__file__).resolve().parent / "data" / "meshes"
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +184,6 @@ def test_render_many(scene, renderer):
     np.testing.assert_array_equal(depth[0], depth0)
 
 
-@needs_meshes
 @pytest.mark.parametrize(
     "file,up", [("table/table.obj", "z"), ("duck/duck.obj", "y"), ("kiva_shelf/pod_lowres.stl", "y")]
 )

@@ -12,8 +12,8 @@ from raem_jax.groundtruth import RGBDRenderer, supported, surface_distance
 from raem_jax.scenes import MissingFileError, SceneFileError
 from raem_jax.scenes import _geometry as geometry
 
-MESHES = Path(__file__).resolve().parents[1] / ".." / "shared" / "meshes"
-needs_meshes = pytest.mark.skipif(not MESHES.is_dir(), reason=f"real meshes not found at {MESHES}")
+#: Three small real meshes vendored from pybullet_data (zlib license: tests/data/meshes/LICENSE).
+MESHES = Path(__file__).resolve().parent / "data" / "meshes"
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,6 @@ def test_y_up_keeps_mesh_upright(tmp_path):
     assert np.linalg.det(scenes.up_rotation("y")) == pytest.approx(1.0)
 
 
-@needs_meshes
 def test_real_meshes_load_upright():
     pod = scenes.load_scene(MESHES / "kiva_shelf" / "pod_lowres.stl", up="y")
     ext = pod.bounds[1] - pod.bounds[0]
