@@ -7,7 +7,7 @@ Reports one view's diagonal as a ratio to one forward render in the same run, th
 the candidates after compilation for each chunk size, peak RSS, and the Spearman rank correlation
 of lower-resolution scores with full-resolution ones; then, for the realistic surface map of the
 renderer benchmark (``--surface-n 0`` skips it), the diagonal's ratio and the time to score
-candidate poses sampled inside the room (SPEC 9's sampler).
+candidate poses sampled inside the room (the protocol's sampler).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Usage: python benchmarks/bench_groundtruth.py [--views N] [--scenes default warehouse]
 
 For each scene: the renderer's set-up time (EGL context, mesh upload, depth-offset calibration),
-then N views at candidate poses near the path (SPEC 9 sampling), each view one color pass plus
+then N views at candidate poses near the path (the protocol's sampler, docs/method.md#candidate-poses), each view one color pass plus
 one depth pass at the shifted principal point.
 """
 

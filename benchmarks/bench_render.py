@@ -5,7 +5,7 @@
     .venv/bin/python benchmarks/bench_render.py --peer-jax-gs PATH --peer-splax PATH
 
 Each case runs in its own process (so peak RSS is that case's): forward time, forward + backward
-of the SPEC 5 loss (L1 rgb + 0.5 L1 depth against a fixed target), first-call (compile) time,
+of the mapping loss (L1 rgb + 0.5 L1 depth against a fixed target), first-call (compile) time,
 the fraction of 16 x 16 tiles truncated, and for capped renders the mean absolute rgb error
 against the complete render. Peers are timed on the same scene when a checkout path is given.
 """

@@ -68,7 +68,7 @@ def surface_map(n: int = 400_000, *, scene: str = "default", views: int = 10, se
     """A realistic surface map: Gaussians unprojected from RGB-D views of a procedural room.
 
     ``views`` ground-truth views (pyrender) from candidate poses along the path are unprojected with
-    SPEC 5's rule (sigma = z / f, about 1 cm at 1-2 m) and ``n`` of the points are kept at random.
+    the first view's rule of docs/method.md#mapping (sigma = z / f, about 1 cm at 1-2 m) and ``n`` of the points are kept at random.
     Returns the map and a camera inside the room (one of the candidate poses, not a mapping view).
     """
     sc = procedural(scene)

@@ -1,4 +1,4 @@
-"""Pinhole cameras in the OpenCV convention (SPEC 2, 4).
+"""Pinhole cameras in the OpenCV convention (docs/method.md#conventions).
 
 A :class:`Camera` holds intrinsics ``fx, fy, cx, cy`` (pixels) as float leaves, the 4x4
 world-to-camera matrix ``w2c`` as a leaf, and the static image size and clip range. The camera
@@ -26,12 +26,12 @@ __all__ = [
     "OPENGL_FROM_OPENCV",
 ]
 
-#: ``c2w_gl = c2w_cv @ OPENGL_FROM_OPENCV`` (flip y and z), SPEC 2.
+#: ``c2w_gl = c2w_cv @ OPENGL_FROM_OPENCV`` (flip y and z), docs/method.md#conventions.
 OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 class Camera(eqx.Module):
-    """A pinhole camera: intrinsics in pixels, world-to-camera pose, static image size (SPEC 4)."""
+    """A pinhole camera: intrinsics in pixels, world-to-camera pose, static image size."""
 
     fx: Float[Array, "*batch"] = eqx.field(converter=float_leaf)
     fy: Float[Array, "*batch"] = eqx.field(converter=float_leaf)
@@ -93,7 +93,7 @@ class Camera(eqx.Module):
 
     @property
     def intrinsics(self) -> Float[Array, "*batch 3 3"]:
-        """The 3x3 intrinsics matrix K (pixel centers at +0.5, SPEC 2)."""
+        """The 3x3 intrinsics matrix K (pixel centers at +0.5, docs/method.md#conventions)."""
         z = jnp.zeros_like(self.fx)
         o = jnp.ones_like(self.fx)
         rows = [

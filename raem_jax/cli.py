@@ -1,8 +1,8 @@
 """The ``raem`` command line: ``raem run``, ``demo``, ``risk``, ``sweep``, ``report`` (argparse subcommands).
 
 - ``raem run CONFIG [--out DIR] [--set key=value ...] [--force] [--stage1-from DIR]`` runs the
-  staged experiment of SPEC 9 (:func:`raem_jax.experiment.run_experiment`) into a run directory
-  (SPEC 11), resuming an earlier run of the same config there.
+  staged experiment of docs/method.md#protocol (:func:`raem_jax.experiment.run_experiment`) into a run directory
+  (docs/method.md#outputs), resuming an earlier run of the same config there.
 - ``raem demo [--out DIR]`` is the main job: the quick protocol (``experiments/configs/quick.toml``)
   on the default scene for FisherRF and RaEM-FisherRF, sharing one stage 1, then the W2 table of
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
@@ -259,7 +259,7 @@ def _demo(args: argparse.Namespace) -> int:
     if beta1 != PAPER_BETA1:
         print(
             f"note: beta1 = {beta1}, not the paper's {PAPER_BETA1} (quick.toml says why): r_mask = beta1 exp(-alpha_k) "
-            f"holds Gaussians only near waypoints with small alpha_k (< about 0.17 m for 0.2, SPEC 7); on a map of a "
+            f"holds Gaussians only near waypoints with small alpha_k (< about 0.17 m for 0.2, docs/method.md#raem-mask); on a map of a "
             f"few small views that is one waypoint or none. The table below shows the mask both radii give."
         )
     metrics, dirs = {}, {}
@@ -386,7 +386,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"raem {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk,sweep,report}")
 
-    run = sub.add_parser("run", help="run the staged experiment of a config (SPEC 9) into a run directory",
+    run = sub.add_parser("run", help="run the staged experiment of a config into a run directory",
                          description="Run the staged risk-aware NBV experiment of CONFIG into a run directory; "
                          "a rerun on the same directory resumes after the last finished step.")
     run.add_argument("config", metavar="CONFIG", help="experiment config (TOML), e.g. experiments/configs/cpu.toml")

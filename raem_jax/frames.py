@@ -1,4 +1,4 @@
-"""Captured RGB-D frames on disk (SPEC 11): RGB as PNG, depth as float32 OpenEXR, cameras as JSON.
+"""Captured RGB-D frames on disk (docs/method.md#outputs): RGB as PNG, depth as float32 OpenEXR, cameras as JSON.
 
 A frames directory holds ``rgb/NNNNNN.png`` (8-bit RGB), ``depth/NNNNNN.exr`` (one float32 channel
 ``Z``: z-depth in meters, 0 = no hit, ZIP compression, lossless) and ``frames.json``::
@@ -9,7 +9,7 @@ A frames directory holds ``rgb/NNNNNN.png`` (8-bit RGB), ``depth/NNNNNN.exr`` (o
                             "near": ..., "far": ..., "w2c": [[...4 x 4...]]}}]}
 
 Cameras are OpenCV (x right, y down, z forward) world-to-camera matrices with pixel centers at
-+0.5 (SPEC 2). Every file is written to a temporary name in the same folder and renamed, so a
++0.5 (docs/method.md#conventions). Every file is written to a temporary name in the same folder and renamed, so a
 reader never sees a half-written file. Readers check shape and dtype and name the file on error.
 """
 

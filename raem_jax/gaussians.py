@@ -321,7 +321,7 @@ class Gaussians(eqx.Module):
         return dataclasses.replace(self, active=active, logit_opacities=logits)
 
     def prune_transparent(self, min_opacity: float = 0.005) -> "Gaussians":
-        """Deactivate Gaussians with opacity below ``min_opacity`` (SPEC 5's pruning rule)."""
+        """Deactivate Gaussians with opacity below ``min_opacity`` (the mapping's pruning rule)."""
         return self.prune(self.opacities >= min_opacity)
 
     def astype(self, dtype) -> "Gaussians":

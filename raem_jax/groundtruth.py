@@ -1,13 +1,13 @@
 """Ground truth from a mesh scene: RGB-D views, exact surface distances, free space.
 
 - :class:`RGBDRenderer` renders RGB and z-depth with pyrender (offscreen EGL), one OpenGL context
-  per scene reused for every view, exactly consistent with :class:`raem_jax.Camera` (SPEC 2).
+  per scene reused for every view, exactly consistent with :class:`raem_jax.Camera` (docs/method.md#conventions).
 - :func:`surface_distance` is the exact closest-point distance to the mesh triangles, without
-  the floor faces by default (SPEC 6): the ground truth ``d_hat_k`` of SPEC 9.
+  the floor faces by default (docs/method.md#risk): the ground truth ``d_hat_k`` of the evaluation.
 - :func:`free_space` and :func:`supported` say where a camera may stand; the candidate poses built
   on them are in :mod:`raem_jax.candidates`.
 
-Choices the spec leaves open (also in ``docs/groundtruth.md``):
+Choices the paper leaves open (also in ``docs/groundtruth.md``):
 
 - Color is rendered **unlit** by default (``lighting="flat"``): the stored vertex/face colors or
   texture, unchanged. Procedural scenes bake a fixed Lambertian shading into their colors and
@@ -44,9 +44,9 @@ __all__ = [
     "CLEARANCE",
 ]
 
-#: Camera-robot heights above the floor for candidate poses (meters, SPEC 9).
+#: Camera-robot heights above the floor for candidate poses (meters, docs/method.md#candidate-poses).
 CAMERA_HEIGHTS = (0.5, 2.0)
-#: Free-space clearance of candidate poses (meters, SPEC 9).
+#: Free-space clearance of candidate poses (meters, docs/method.md#candidate-poses).
 CLEARANCE = 0.2
 
 # One EGL context at a time: pyrender's contexts are made current on the calling thread.
@@ -84,7 +84,7 @@ def _pyrender_mesh(pyrender, mesh: trimesh.Trimesh, *, lit: bool):
 
 
 class RGBDRenderer:
-    """Ground-truth RGB-D views of a scene (SPEC 2): ``render(camera) -> (rgb uint8, z-depth float32)``.
+    """Ground-truth RGB-D views of a scene (docs/method.md#scenes): ``render(camera) -> (rgb uint8, z-depth float32)``.
 
     One pyrender ``OffscreenRenderer`` (one EGL context) serves every view; the viewport follows the
     camera's image size. Depth is z-depth in meters with 0 where no surface is hit (or beyond
@@ -230,7 +230,7 @@ def _light_pose(direction: np.ndarray) -> np.ndarray:
 def measure_depth_sample_offset(renderer, *, size: int = 128) -> tuple[float, float]:
     """Where pyrender's depth read-back samples a pixel: offset (columns, rows) in pixels from its center.
 
-    pyrender resolves its 4x multisampled depth buffer by keeping one sample (SPEC 2). Two
+    pyrender resolves its 4x multisampled depth buffer by keeping one sample (docs/method.md#scenes). Two
     calibration planes, tilted along the image x and y axes, are rendered with an unshifted
     camera; their inverse depth is linear in the pixel coordinate, so the mean difference to the
     exact inverse depth at pixel centers, over the slope, is the sample offset. The offset is a
@@ -287,8 +287,8 @@ def surface_distance(
 ) -> Float[np.ndarray, "*n"]:
     """Exact distance from each point to the scene's surface (closest point on the triangles).
 
-    By default the floor faces (all vertices at or below ``floor_height + floor_margin``, SPEC 6)
-    are left out: the ground-truth obstacle distance ``d_hat_k`` of SPEC 9. Returns float64.
+    By default the floor faces (all vertices at or below ``floor_height + floor_margin``, docs/method.md#risk)
+    are left out: the ground-truth obstacle distance ``d_hat_k`` of the evaluation. Returns float64.
     """
     p = _points(points, "surface_distance")
     mesh = scene.mesh if include_floor else scene.obstacle_mesh(floor_margin)
@@ -296,7 +296,7 @@ def surface_distance(
 
 
 def free_space(scene: Scene, points: Real[ArrayLike, "*n 3"] | NestedList, clearance: float = CLEARANCE) -> Bool[np.ndarray, "*n"]:
-    """Points at least ``clearance`` from every surface, floor included (no inside test, SPEC 9)."""
+    """Points at least ``clearance`` from every surface, floor included (no inside test: scans are not watertight)."""
     if not (np.isfinite(clearance) and clearance >= 0):
         raise ValueError(f"free_space: clearance must be a non-negative number, got {clearance}")
     return surface_distance(scene, points, include_floor=True) >= clearance

@@ -1,4 +1,4 @@
-"""Evaluation metric (SPEC 9): 2-Wasserstein distance between closest-distance distributions.
+"""Evaluation metric (docs/method.md#evaluation): 2-Wasserstein distance between closest-distance distributions.
 
 Per waypoint k the map gives ``N(mu_k, sigma_k^2)``, the distance to its AV@R-closest Gaussian
 (:func:`closest_distance`), and the ground truth gives ``N(d_hat_k, sigma_hat^2)``. Between two 1D
@@ -46,7 +46,7 @@ def closest_distance(
     obstacle_mask: ObstacleMask | None = None,
     method: str = "auto",
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
-    """(mu_k, sigma_k) of d(p_k, x_i*) for the AV@R-closest Gaussian i* (SPEC 9).
+    """(mu_k, sigma_k) of d(p_k, x_i*) for the AV@R-closest Gaussian i* (docs/method.md#evaluation).
 
     ``means`` is a :class:`~raem_jax.gaussians.Gaussians` (its covariances when anisotropic) or
     the centers with ``sigmas_or_covariances``, as in :func:`raem_jax.risk.path_risk`.

@@ -1,4 +1,4 @@
-"""3DGS PLY interchange (SPEC 3): :func:`save_ply` and :func:`load_ply`, numpy only.
+"""3DGS PLY interchange (docs/method.md#gaussian-scene, docs/ply.md): :func:`save_ply` and :func:`load_ply`, numpy only.
 
 Files use the layout of the reference INRIA 3DGS trainer: one ``vertex`` element whose float32
 properties are ``x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 [f_rest_*] opacity scale_0 scale_1 scale_2

@@ -1,4 +1,4 @@
-"""Next-best-view policies behind one interface (SPEC 7, 8): FisherRF, RaEM and the ablations.
+"""Next-best-view policies behind one interface (docs/method.md#policies): FisherRF, RaEM and the ablations.
 
 A policy is one small registered frozen object (:class:`Policy`, modeled on gsplat's strategies)
 holding its own parameters (``RaEMFisherRF(beta1=0.5)``), the name of the policy that runs its
@@ -208,7 +208,7 @@ def ray_entropy_image(
     mask: Bool[Array, " n"] | None = None,
     pair_capacity: int | None = None,
 ) -> Float[Array, "h w"]:
-    """Per-pixel entropy ``-sum_k w^_k log w^_k`` of the normalized compositing weights (SPEC 8).
+    """Per-pixel entropy ``-sum_k w^_k log w^_k`` of the normalized compositing weights (docs/method.md#policies).
 
     With ``mask`` only those Gaussians' weights are kept and renormalized among themselves. A
     pixel without any (kept) weight has entropy 0.
@@ -519,7 +519,7 @@ del _policy
 
 # ---------------------------------------------------------------------------------- masks
 def policy_mask(name: str | Policy, gaussians: Gaussians, path: Waypoints, config: PolicyConfig = PolicyConfig()) -> Bool[Array, " n"] | None:
-    """The Gaussian mask M(p) of a masked policy (SPEC 7); None for an unmasked one."""
+    """The Gaussian mask M(p) of a masked policy (docs/method.md#raem-mask); None for an unmasked one."""
     policy = get_policy(name)
     if not policy.masked:
         return None
@@ -541,7 +541,7 @@ def select(
     *,
     config: PolicyConfig = PolicyConfig(),
 ) -> Selection:
-    """Score ``candidates`` with a policy and pick the best (SPEC 7, 8).
+    """Score ``candidates`` with a policy and pick the best (docs/method.md#policies).
 
     **Arguments:**
 

@@ -1,4 +1,4 @@
-"""Sweeps (SPEC 9, 11): many experiment runs from one base config, on a local pool or on Ray.
+"""Sweeps (docs/sweeps.md): many experiment runs from one base config, on a local pool or on Ray.
 
 A sweep file names a base config and the axes that vary::
 
@@ -24,7 +24,7 @@ loaded strictly by :func:`load_sweep`, so an unknown key or a bad value is an er
 before any run starts. A run's name lists its values, e.g. ``scene=office,policy=fisherrf,seed=1``
 (a key is shortened to its last part, ``x.name`` to ``x``, where that stays unambiguous).
 
-:func:`run_sweep` runs them into ``out_dir/<run name>/`` (one run directory each, SPEC 11):
+:func:`run_sweep` runs them into ``out_dir/<run name>/`` (one run directory each, docs/method.md#outputs):
 
 - a run whose directory holds its finished run (same ``config.toml``, a ``metrics.json``) is
   skipped; an unfinished one resumes after its last finished step;

@@ -1,6 +1,6 @@
 """Shared test references: dense renderers (every pixel against every Gaussian) and small scenes.
 
-Two dense references with SPEC 4's constants, never the code under test:
+Two dense references with the renderer's constants (docs/method.md#rendering), never the code under test:
 
 * :func:`dense_numpy` -- float64 NumPy composite (rgb, depth, silhouette), for forward checks;
 * :func:`dense_weights` -- the same composite in JAX as per-pixel compositing weights, so that
@@ -18,7 +18,7 @@ from raem_jax.rendering import ALPHA_MIN
 
 
 def dense_numpy(g: Gaussians, cam: Camera, subset=None) -> np.ndarray:
-    """Float64 dense composite (H, W, 5: rgb, depth, silhouette) with SPEC 4's constants.
+    """Float64 dense composite (H, W, 5: rgb, depth, silhouette) with the renderer's constants.
 
     ``subset`` (bool (N,)) composites only those Gaussians.
     """

@@ -1,4 +1,4 @@
-"""Camera conventions (SPEC 2, 4): look_at, projection, pixel rays, OpenGL conversion, stacking."""
+"""Camera conventions (docs/method.md#conventions): look_at, projection, pixel rays, OpenGL conversion, stacking."""
 
 import jax
 import jax.numpy as jnp

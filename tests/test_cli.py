@@ -281,7 +281,7 @@ def test_risk_on_a_reference_layout_ply(tmp_path, capsys):
     text = capsys.readouterr().out
     rows, lines = _rows(text)
     assert "anisotropic covariances" in lines[0]
-    # reference: the float32 file values, transformed to world meters, brute-force AV@R (SPEC 6)
+    # reference: the float32 file values, transformed to world meters, brute-force AV@R (docs/method.md#risk)
     f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)
     m = f32(file_means) @ rot.T * scale
     covs = np.stack([(_quat_rotmat(q) * np.exp(2 * s)) @ _quat_rotmat(q).T for q, s in zip(f32(quats), f32(log_scales))])

@@ -1,4 +1,4 @@
-"""The staged experiment (SPEC 9, 11): end to end on the quick config, resume, stage-1 reuse, config errors."""
+"""The staged experiment (docs/method.md#protocol): end to end on the quick config, resume, stage-1 reuse, config errors."""
 
 import dataclasses
 import json

@@ -1,7 +1,7 @@
-"""Fisher diagonals and EIG against independent references (SPEC 8).
+"""Fisher diagonals and EIG against independent references (docs/method.md#fisher-information-and-eig).
 
 The brute force is ``jax.jacfwd`` of the dense float64 reference renderer of ``tests/helpers.py`` (every pixel
-against every Gaussian, depth-sorted, SPEC 4's constants), never of ``render`` (whose custom VJP
+against every Gaussian, depth-sorted, the renderer's constants of docs/method.md#rendering), never of ``render`` (whose custom VJP
 shares the code under test).
 """
 

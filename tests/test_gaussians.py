@@ -1,4 +1,4 @@
-"""The Gaussian scene pytree (SPEC 3): capacity buckets, active mask, gradients and optax updates."""
+"""The Gaussian scene pytree (docs/method.md#gaussian-scene): capacity buckets, active mask, gradients and optax updates."""
 
 import dataclasses
 

@@ -261,7 +261,7 @@ def test_floor_faces_left_out(scene):
     p = np.array([[2.0, 2.0, 0.3]])
     assert surface_distance(scene, p, include_floor=True)[0] == pytest.approx(0.3, abs=1e-9)
     assert surface_distance(scene, p)[0] > 1.0
-    # a slab of 4 cm on the floor is all floor faces (SPEC 6 margin 0.05 m)
+    # a slab of 4 cm on the floor is all floor faces (the floor margin of 0.05 m, docs/method.md#risk)
     slab = trimesh.creation.box((1, 1, 0.04), transform=trimesh.transformations.translation_matrix((0, 0, 0.02)))
     wall = trimesh.creation.box((0.1, 1, 1), transform=trimesh.transformations.translation_matrix((3, 0, 0.5)))
     s = scenes.Scene("slab", trimesh.util.concatenate([slab, wall]), np.zeros((0, 3)), 0.0)

@@ -1,4 +1,4 @@
-"""Mapping (SPEC 5): initialization, densification, the optimistix fit, the Mapper's state, resume and errors."""
+"""Mapping (docs/method.md#mapping): initialization, densification, the optimistix fit, the Mapper's state, resume and errors."""
 
 import dataclasses
 import importlib
@@ -131,7 +131,7 @@ def test_unproject_bad_input():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_densify_mask_matches_pixelwise_rule(seed):
-    """The vectorized rule against a per-pixel loop of SPEC 5's wording."""
+    """The vectorized rule against a per-pixel loop of the densify rule as docs/method.md#mapping words it."""
     rng = np.random.default_rng(seed)
     h, w = 9, 11
     depth = rng.uniform(1.0, 4.0, (h, w))
@@ -157,7 +157,7 @@ def test_densify_mask_matches_pixelwise_rule(seed):
 @pytest.mark.parametrize("cap", [0.3, 1.0])
 def test_densify_cap_admits_new_surfaces_that_fill_most_of_the_view(cap):
     """Most of the view sees a surface 0.5-2 m in front of the map: the median error is that gap, so
-    SPEC 5's uncapped threshold (50 x median) admits none of it; a cap admits the pixels whose gap
+    SplaTAM's uncapped threshold (50 x median) admits none of it; a cap admits the pixels whose gap
     exceeds it (a per-pixel loop as reference)."""
     rng = np.random.default_rng(3)
     h, w = 9, 11

@@ -1,4 +1,4 @@
-"""Next-best-view policies (SPEC 7, 8): one interface by name, masks by hand, ray entropy by a dense reference."""
+"""Next-best-view policies (docs/method.md#policies): one interface by name, masks by hand, ray entropy by a dense reference."""
 
 import jax
 import jax.numpy as jnp

@@ -414,7 +414,7 @@ def test_environment_mask_vs_brute_force():
 
 
 def test_raem_pipeline_default_mask_nonempty_only_near_obstacles():
-    """SPEC 7: with beta1 = 0.2 the mask holds Gaussians only where alpha_k < about 0.17 m."""
+    """docs/method.md#raem-mask: with beta1 = 0.2 the mask holds Gaussians only where alpha_k < about 0.17 m."""
     means = np.array([[0.0, 0.1, 0.3], [5.0, 1.0, 0.3], [5.0, -1.0, 0.3]])
     sig = np.array([0.01, 0.01, 0.01])
     wp = np.array([[0.0, 0.0, 0.3], [5.0, 0.0, 0.3]])

@@ -1,4 +1,4 @@
-"""The staged risk-aware NBV experiment (SPEC 9, 11): config, protocol, run directories, plots.
+"""The staged risk-aware NBV experiment (docs/method.md#protocol): config, protocol, run directories, plots.
 
 - :mod:`~raem_jax.experiment.config`: :class:`ExperimentConfig` and its parts, strict TOML loading.
 - :mod:`~raem_jax.experiment.protocol`: :func:`run_experiment` and :class:`Results`.

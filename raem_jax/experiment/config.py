@@ -1,4 +1,4 @@
-"""The experiment's configuration (SPEC 9): nested frozen dataclasses, loaded strictly from TOML.
+"""The experiment's configuration (docs/method.md#protocol): nested frozen dataclasses, loaded strictly from TOML.
 
 One TOML document per run, one table per part::
 
@@ -80,7 +80,7 @@ class SceneConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CaptureConfig:
-    """The RGB-D camera of every captured view and candidate (SPEC 2: 256 x 256, 90 degrees)."""
+    """The RGB-D camera of every captured view and candidate (default 256 x 256, 90 degrees: docs/method.md#conventions)."""
 
     width: int = 256
     height: int = 256
@@ -94,7 +94,7 @@ class CaptureConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ProtocolConfig:
-    """The staged protocol of SPEC 9 (paper defaults).
+    """The staged protocol of docs/method.md#protocol (paper defaults).
 
     ``initial_views`` lists poses ``[eye_x, eye_y, eye_z, target_x, target_y, target_z]`` (world
     meters, image up towards +z); empty gives the default view: above the first waypoint at
@@ -284,7 +284,7 @@ def dump_experiment_config(config: ExperimentConfig) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class EvaluationConfig:
-    """The evaluation (SPEC 9): the ground truth's sigma_hat and whether to draw the plots."""
+    """The evaluation (docs/method.md#evaluation): the ground truth's sigma_hat and whether to draw the plots."""
 
     sigma_hat: float = 1e-3
     plots: bool = True
@@ -296,7 +296,7 @@ class EvaluationConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
-    """One run of the staged protocol (SPEC 9): scene, capture, protocol, mapping, policy, evaluation, seed."""
+    """One run of the staged protocol (docs/method.md#protocol): scene, capture, protocol, mapping, policy, evaluation, seed."""
 
     scene: SceneConfig = SceneConfig()
     capture: CaptureConfig = CaptureConfig()

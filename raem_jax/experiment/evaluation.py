@@ -1,4 +1,4 @@
-"""The evaluation of a map after each step (SPEC 9): risk and W2 along the path, and coverage.
+"""The evaluation of a map after each step (docs/method.md#evaluation): risk and W2 along the path, and coverage.
 
 W2 per waypoint compares ``N(||mu_i* - p_k||, sigma_i*^2)`` of the AV@R-closest obstacle Gaussian
 with ``N(d_hat_k, sigma_hat^2)``, d_hat_k the exact distance to the mesh without its floor. The
@@ -69,7 +69,7 @@ def surface_coverage(samples: np.ndarray, frames) -> np.ndarray:
 
 
 class Evaluator:
-    """The evaluation of a map against the scene's ground truth (SPEC 9), set up once per run.
+    """The evaluation of a map against the scene's ground truth (docs/method.md#evaluation), set up once per run.
 
     **Arguments:**
 

@@ -1,4 +1,4 @@
-"""The run's plots (SPEC 11), drawn with matplotlib's Agg backend and written atomically as PNG."""
+"""The run's plots (docs/method.md#outputs), drawn with matplotlib's Agg backend and written atomically as PNG."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The staged risk-aware NBV protocol (SPEC 9): capture, fit, select, capture again, evaluate.
+"""The staged risk-aware NBV protocol (docs/method.md#protocol): capture, fit, select, capture again, evaluate.
 
 :func:`run_experiment` runs one :class:`~raem_jax.experiment.config.ExperimentConfig` into a run
 directory (:mod:`raem_jax.experiment.rundir`):
@@ -17,7 +17,7 @@ directory (:mod:`raem_jax.experiment.rundir`):
 Candidates of step k are drawn with ``numpy.random.default_rng([seed, k])`` and the random policy
 uses ``jax.random.fold_in(PRNGKey(seed), k)``, so a step's randomness does not depend on the
 history and a resumed run draws what an uninterrupted one draws. The mapper is seeded with
-``seed``. After every step the map is evaluated (SPEC 9): alpha_k and the AV@R-closest Gaussian
+``seed``. After every step the map is evaluated (docs/method.md#evaluation): alpha_k and the AV@R-closest Gaussian
 per waypoint, the W2 per waypoint against ``N(d_hat_k, sigma_hat^2)``, ``w2_mean``, ``w2_joint``,
 the Gaussian count, the size of the RaEM mask with the paper's beta1 = 0.2, beta2 = 1 on the
 map the step selected on (``raem_mask_size_paper``, whatever the config's radius), and the
@@ -85,7 +85,7 @@ def build_scene(config: ExperimentConfig):
 
 
 def initial_cameras(config: ExperimentConfig, scene) -> list[Camera]:
-    """The initial views (SPEC 9): the config's poses, or the default view above the first waypoint."""
+    """The initial views (docs/method.md#protocol): the config's poses, or the default view above the first waypoint."""
     cap, prot = config.capture, config.protocol
     kw = dict(width=cap.width, height=cap.height, fov_deg=cap.fov_deg)
     if prot.initial_views:

@@ -1,4 +1,4 @@
-"""The run directory of SPEC 11: its layout, atomic writes, the config check and the step log.
+"""The run directory (docs/method.md#outputs): its layout, atomic writes, the config check and the step log.
 
 Layout::
 

@@ -1,4 +1,4 @@
-"""Fisher information of a Gaussian map per view and expected information gain (SPEC 8, FisherRF).
+"""Fisher information of a Gaussian map per view and expected information gain (FisherRF; docs/method.md#fisher-information-and-eig).
 
 For a view x with rendered color ``f(x; w)`` (and depth ``D(x; w)``), the per-view Fisher diagonal is
 
@@ -132,7 +132,7 @@ def view_fisher_diagonal(
     depth_weight: float = 0.0,
     pair_capacity: int | None = None,
 ) -> Gaussians:
-    """Per-view Fisher diagonal ``H(x)_j = sum_pixels sum_c (d f_c / d w_j)^2 (+ depth term)`` (SPEC 8).
+    """Per-view Fisher diagonal ``H(x)_j = sum_pixels sum_c (d f_c / d w_j)^2 (+ depth term)``.
 
     One unbatched camera; use :func:`accumulate` or :func:`eig_scores` for many. An even-width view
     is computed as :data:`CONCURRENT_CHUNKS` vertical strips at once (:func:`.views.strips`, a CPU
@@ -165,7 +165,7 @@ def accumulate(
     chunk: int = DEFAULT_CHUNK,
     pair_capacity: int | None = None,
 ) -> Gaussians:
-    """``H_train = sum over the captured views of H(x)`` (SPEC 8).
+    """``H_train = sum over the captured views of H(x)``.
 
     **Arguments:**
 

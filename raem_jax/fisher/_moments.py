@@ -1,4 +1,4 @@
-"""Per-slot second moments of a view's derivatives, and the Fisher diagonal they give (SPEC 8).
+"""Per-slot second moments of a view's derivatives, and the Fisher diagonal they give (docs/method.md#fisher-information-and-eig).
 
 Inside a pixel, every output derivative with respect to Gaussian i goes through the slot's eight
 image-space values ``theta = (u, v, r, o, c_r, c_g, c_b, z)``. The reverse traversal of the

@@ -1,4 +1,4 @@
-"""Scene fitting (SPEC 5), SplaTAM-style: initialization, densification, optimistix fitting, the ``Mapper``.
+"""Scene fitting (docs/method.md#mapping), SplaTAM-style: initialization, densification, optimistix fitting, the ``Mapper``.
 
 - ``_initialize``: new Gaussians from an RGB-D view (:func:`unproject`) and the
   pixels a new view adds them at (:func:`densify_mask`);

@@ -1,4 +1,4 @@
-"""Fitting the Gaussians to a window of RGB-D views with optimistix (SPEC 5).
+"""Fitting the Gaussians to a window of RGB-D views with optimistix (docs/method.md#mapping).
 
 The loss of one iteration over the views ``V`` of its keyframe window is
 

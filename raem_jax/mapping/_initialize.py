@@ -1,4 +1,4 @@
-"""New Gaussians from an RGB-D view (SPEC 5): the first view's unprojection and later views' densification.
+"""New Gaussians from an RGB-D view (docs/method.md#mapping): the first view's unprojection and later views' densification.
 
 :func:`unproject` turns pixels of an RGB-D view into one Gaussian each: center
 ``x = (u + 0.5 - cx) z / fx``, ``y = (v + 0.5 - cy) z / fy`` in the camera frame (pixel index
@@ -19,7 +19,7 @@ __all__ = ["back_project", "densify_mask", "unproject"]
 
 
 def back_project(camera: Camera, u, v, z) -> Float[np.ndarray, "... 3"]:
-    """World points (float64) of pixel indices ``(u, v)`` at z-depth ``z``: SPEC 5's
+    """World points (float64) of pixel indices ``(u, v)`` at z-depth ``z``: the mapping's
     ``x = (u + 0.5 - cx) z / fx``, ``y = (v + 0.5 - cy) z / fy`` in the camera frame, moved to the world."""
     u, v, z = (np.asarray(a, dtype=np.float64) for a in (u, v, z))
     fx, fy, cx, cy = (float(np.asarray(x)) for x in (camera.fx, camera.fy, camera.cx, camera.cy))
@@ -39,7 +39,7 @@ def unproject(
     dtype=None,
     floor: Bool[np.ndarray, "h w"] | None = None,
 ) -> Gaussians:
-    """One Gaussian per valid depth pixel (every ``stride``-th pixel in each axis), SPEC 5's init.
+    """One Gaussian per valid depth pixel (every ``stride``-th pixel in each axis), the first view's initialization.
 
     **Arguments:**
 
@@ -88,14 +88,14 @@ def densify_mask(
     depth_error_factor: float = 50.0,
     depth_error_cap: float | None = None,
 ) -> Bool[np.ndarray, "h w"]:
-    """The pixels of a new view to add Gaussians at (SPEC 5), as SplaTAM does.
+    """The pixels of a new view to add Gaussians at (docs/method.md#mapping), as SplaTAM does.
 
     A valid pixel (observed depth > 0) qualifies where the map's silhouette is below
     ``silhouette_threshold``, or where the map's surface lies behind the observation: rendered
     depth (``sum w z``) greater than the observed depth by more than ``depth_error_factor`` times
     the median absolute depth error over the valid pixels. Invalid pixels never qualify.
 
-    ``depth_error_cap`` (meters; ``None``, SPEC 5's rule, by default) caps that threshold. When most
+    ``depth_error_cap`` (meters; ``None``, SplaTAM's uncapped rule, by default) caps that threshold. When most
     of a view sees new surfaces in front of the map, the median error is itself one of them and the
     uncapped threshold admits none (``docs/mapping.md``).
     """

@@ -1,4 +1,4 @@
-"""The incremental mapper (SPEC 5): one captured view at a time, densify, fit, prune; saved and restored whole.
+"""The incremental mapper (docs/method.md#mapping): one captured view at a time, densify, fit, prune; saved and restored whole.
 
 :meth:`Mapper.add_frame` takes view ``k``:
 
@@ -128,7 +128,7 @@ def _check_frame(frame, view: int, first: Frame | None) -> Frame:
 
 
 class Mapper:
-    """An incrementally fitted Gaussian map (SPEC 5): ``add_frame`` per captured view, ``save`` / ``restore``.
+    """An incrementally fitted Gaussian map (docs/method.md#mapping): ``add_frame`` per captured view, ``save`` / ``restore``.
 
     **Arguments:**
 

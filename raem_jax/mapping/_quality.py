@@ -7,7 +7,7 @@ where the map covers a pixel only partly).
 
 :func:`surface_sampling` says, for every pixel of a view, how frontally any training view saw the
 surface point that pixel sees. It separates what the fit got wrong from what no fit could know: an
-isotropic Gaussian of one pixel's footprint (SPEC 5, ``sigma = z / f``) stands for a surface patch
+isotropic Gaussian of one pixel's footprint (docs/method.md#mapping, ``sigma = z / f``) stands for a surface patch
 ``z / (f cos theta)`` long along the tilt, so a surface seen at ``cos theta < 0.5`` (more than 60
 degrees from its normal) is sampled more than ``2 sigma`` apart and shows holes from any other view.
 """

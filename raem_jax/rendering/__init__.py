@@ -1,4 +1,4 @@
-"""Differentiable tile-based splatting of isotropic Gaussians (SPEC 4), in pure JAX.
+"""Differentiable tile-based splatting of isotropic Gaussians (docs/method.md#rendering), in pure JAX.
 
 The renderer is a small package whose modules follow the pipeline:
 
@@ -219,7 +219,7 @@ def render(
     tile_capacity: int | None = None,
     pair_capacity: int | None = None,
 ) -> RenderOutput:
-    """Render RGB, z-depth and silhouette of the Gaussians seen by ``camera`` (SPEC 4).
+    """Render RGB, z-depth and silhouette of the Gaussians seen by ``camera`` (docs/method.md#rendering).
 
     Complete by default: every tile's list is composited until its pixels end. A stacked camera
     renders a batch (vmap). Differentiable (custom VJP), jit- and vmap-able.

@@ -1,4 +1,4 @@
-"""Projection and tile binning (SPEC 4's first two stages), each a pure function.
+"""Projection and tile binning (the first two stages of docs/method.md#rendering), each a pure function.
 
 1. :func:`project` maps Gaussians to image-space splats (center ``(u, v)`` in pixels, screen radius
    ``r = f s / z`` with ``f = (fx + fy) / 2``, opacity, camera depth ``z``). Gaussians with
@@ -8,7 +8,7 @@
    flat array of (tile, depth-rank) keys, so a tile's list may be of any length; its size, the
    *pair capacity*, is a static shape (see :func:`pair_capacity`). Renders use 8 x 8 tiles
    (:data:`FINE_TILE`), whose shorter lists cost less per pixel; a capped render cuts each of
-   them where SPEC 4's truncated 16 x 16 list ends, so its image is that of the 16 x 16 tiles.
+   them where the capped render's truncated 16 x 16 list ends, so its image is that of the 16 x 16 tiles.
 
 The one sort primitive, :func:`raem_jax._backend.sort_keys`, is backend-specific (a host sort on
 CPU, ``jnp.sort`` elsewhere); :func:`depth_order` builds a stable depth argsort from it.
@@ -292,7 +292,7 @@ def bin_tiles(
 
     Pairs are sorted by tile, then by depth (ties: lower index first). With ``tile_capacity``,
     each list keeps only the splats among the first ``tile_capacity`` of its 16 x 16 tile's list
-    (SPEC 4's truncation, whatever ``tile`` divides 16): the 16 x 16 lists are binned as well, and
+    (the capped render's truncation, whatever ``tile`` divides 16): the 16 x 16 lists are binned as well, and
     each finer list is cut at the depth rank of its 16 x 16 tile's last kept splat. Pairs beyond
     ``capacity`` are dropped; ``true_count`` keeps every list's full length, so that truncation
     is counted exactly.

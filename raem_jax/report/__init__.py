@@ -1,4 +1,4 @@
-"""The report of a sweep (SPEC 9, 11): Tables I and II with confidence intervals, CSV, Markdown and plots.
+"""The report of a sweep (docs/method.md#evaluation): Tables I and II with confidence intervals, CSV, Markdown and plots.
 
 :func:`collect_runs` reads run directories (``config.toml`` + ``metrics.json``; a sweep's
 ``sweep.json`` for the runs that failed before writing one) from any number of sweep or run

@@ -1,4 +1,4 @@
-"""Risk of collision (SPEC 6) and risk-aware environment masking (SPEC 7).
+"""Risk of collision and risk-aware environment masking (docs/method.md#risk, #raem-mask).
 
 For a waypoint p and a Gaussian x_i ~ N(mu_i, Sigma_i) the signed distance
 ``d(p, x_i) = <x_i - p, u>``, ``u = (mu_i - p) / ||mu_i - p||``, is normal with mean ``||mu_i - p||``
@@ -8,7 +8,7 @@ form). Its lower-tail AV@R at confidence level eps is ``mu - kappa_eps sigma`` w
 paper's ``1 / (sqrt(2 pi) eps exp(iota^2))``. kappa is computed from ``ndtri`` in log space, which
 stays accurate in float32 over the whole of (0, 1) (the erfinv form loses digits near eps = 1).
 
-Choices the SPEC leaves open, made here:
+Choices the paper leaves open, made here:
 
 * **Coincident points.** The direction u is undefined when mu_i = p *exactly* (after rounding:
   all three coordinate differences are zero). Isotropic: sigma_i. Anisotropic: the square root of

@@ -1,4 +1,4 @@
-"""Exact pruned search for the per-waypoint minimum AV@R (SPEC 6), and its brute-force twin.
+"""Exact pruned search for the per-waypoint minimum AV@R (docs/method.md#risk), and its brute-force twin.
 
 The Gaussians are sorted once per call into Morton (Z-order) order and cut into fixed-size blocks;
 each block keeps its bounding box and the largest ``kappa * sigma`` of its members (anisotropic:

@@ -1,4 +1,4 @@
-"""Signed-distance statistics (SPEC 6, Lemma 1): kappa, covariance summaries, per-pair (mu, sigma).
+"""Signed-distance statistics (docs/method.md#risk, the paper's Lemma 1): kappa, covariance summaries, per-pair (mu, sigma).
 
 For a waypoint p and a Gaussian x_i ~ N(mu_i, Sigma_i) the signed distance
 ``d(p, x_i) = <x_i - p, u>``, ``u = (mu_i - p) / ||mu_i - p||``, is normal with mean ``||mu_i - p||``

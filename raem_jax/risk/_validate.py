@@ -1,4 +1,4 @@
-"""Argument checks shared by the risk and metrics functions (SPEC 6: eager, before tracing).
+"""Argument checks shared by the risk and metrics functions (eager, before tracing: docs/method.md#conventions).
 
 Concrete inputs are checked in NumPy, before any tracing, and raise a one-line ``ValueError``
 naming the function and the argument; traced inputs (inside a caller's ``jit``) get an

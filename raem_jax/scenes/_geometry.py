@@ -11,7 +11,7 @@ import trimesh
 
 __all__ = ["FLOOR_MARGIN", "floor_face_mask", "closest_distance", "first_hits", "inside_mask"]
 
-#: Floor margin of SPEC 6 (meters).
+#: Floor margin of the risk's floor rule (meters, docs/method.md#risk).
 FLOOR_MARGIN = 0.05
 
 # Directions for the inside test: the 6 axes and the 8 cube diagonals.
@@ -21,7 +21,7 @@ _INSIDE_DIRS = np.concatenate(
 
 
 def floor_face_mask(mesh: trimesh.Trimesh, floor_height: float, margin: float = FLOOR_MARGIN) -> np.ndarray:
-    """Faces (F,) whose three vertices all lie at or below ``floor_height + margin`` (SPEC 6)."""
+    """Faces (F,) whose three vertices all lie at or below ``floor_height + margin`` (docs/method.md#risk)."""
     z = np.asarray(mesh.vertices)[:, 2][np.asarray(mesh.faces)]
     return np.all(z <= floor_height + margin, axis=1)
 

@@ -1,4 +1,4 @@
-"""User meshes as scenes (SPEC 10): .obj (+.mtl, textures), .glb/.gltf, .ply, .stl, with a path file.
+"""User meshes as scenes: .obj (+.mtl, textures), .glb/.gltf, .ply, .stl, with a path file (docs/method.md#scenes).
 
 The mesh is scaled by ``scale`` (file units to meters) and rotated so that its ``up`` axis becomes
 the world +z (a proper rotation, so handedness and texture are kept; for ``up="y"``, as in glTF,
@@ -209,7 +209,7 @@ def load_scene(
 
 
 def _check_waypoints(scene: Scene, path_file: Path) -> None:
-    """Waypoints must lie above the floor and outside the geometry (SPEC 10)."""
+    """Waypoints must lie above the floor and outside the geometry."""
     path = scene.path
     under = np.nonzero(path[:, 2] < scene.floor_height)[0]
     if len(under):

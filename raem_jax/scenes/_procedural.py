@@ -1,4 +1,4 @@
-"""Procedural indoor scenes: rooms, corridors and furniture-like obstacles with a robot path (SPEC 10).
+"""Procedural indoor scenes: rooms, corridors and furniture-like obstacles with a robot path (docs/method.md#scenes).
 
 Every scene is built from axis-aligned (or z-rotated) boxes, tables, shelves, chairs and pillars
 on a floor, inside walls of 2.5-3 m (no ceiling, so overview renders can look in from above).
@@ -11,8 +11,8 @@ the same color from every view, as the Gaussian map's view-independent colors as
 The layouts are hand-placed (so the path's clearance profile is a design property); the seed
 (derived from the name) drives colors, texture and small clutter. The same name gives the same
 vertices, faces and colors on every call and machine. Each path has 10 waypoints at 0.3 m above
-the floor whose clearance to the obstacle surface (the mesh without its floor, SPEC 6) goes from
-under 0.15 m (where the paper's default RaEM mask is non-empty, SPEC 7) to over 1.5 m; this is
+the floor whose clearance to the obstacle surface (the mesh without its floor, docs/method.md#risk) goes from
+under 0.15 m (where the paper's default RaEM mask is non-empty, docs/method.md#raem-mask) to over 1.5 m; this is
 checked when the scene is built.
 """
 

@@ -1,4 +1,4 @@
-"""The ground-truth scene: one world-frame mesh (z up), a robot path and the floor height (SPEC 2, 6, 10)."""
+"""The ground-truth scene: one world-frame mesh (z up), a robot path and the floor height (docs/method.md#scenes)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from . import _geometry as geometry
 
 __all__ = ["Scene", "ROBOT_HEIGHT", "FLOOR_MARGIN"]
 
-#: Default height of the payload robot's waypoints above the floor (meters, SPEC 2).
+#: Default height of the payload robot's waypoints above the floor (meters, docs/method.md#conventions).
 ROBOT_HEIGHT = 0.3
-#: Faces whose vertices all lie at or below ``floor_height + FLOOR_MARGIN`` are floor (SPEC 6).
+#: Faces whose vertices all lie at or below ``floor_height + FLOOR_MARGIN`` are floor (docs/method.md#risk).
 FLOOR_MARGIN = geometry.FLOOR_MARGIN
 
 
@@ -74,7 +74,7 @@ class Scene:
         return geometry.floor_face_mask(self.mesh, self.floor_height, margin)
 
     def obstacle_mesh(self, margin: float = FLOOR_MARGIN) -> trimesh.Trimesh:
-        """The mesh without its floor faces (SPEC 6), cached per margin."""
+        """The mesh without its floor faces (docs/method.md#risk), cached per margin."""
         key = ("obstacle_mesh", float(margin))
         if key not in self._cache:
             keep = ~self.floor_faces(margin)
