@@ -102,7 +102,7 @@ def project(gaussians: Gaussians, camera: Camera) -> ProjectedGaussians:
     cx, cy = camera.cx.astype(dtype), camera.cy.astype(dtype)
     m = gaussians.means
     # R p + t as three multiply-adds per row, fused, not a (n, 3) x (3, 3) matmul (a library call
-    # on the CPU backend; timing in docs/benchmarks.md, "Projection")
+    # on the CPU backend; timing in docs/benchmarks.md, "Where the code's choices are measured")
     x, y, z = (m[:, 0] * rot[i, 0] + m[:, 1] * rot[i, 1] + m[:, 2] * rot[i, 2] + trans[i] for i in range(3))
     valid = (gaussians.mask > 0.5) & (z > camera.near) & (z < camera.far)
     zs = jnp.where(valid, z, 1.0)
