@@ -13,8 +13,8 @@ from raem_jax.candidates import sample_candidate_cameras
 from raem_jax.groundtruth import RGBDRenderer, free_space, supported, surface_distance
 from raem_jax.scenes import _geometry as geometry
 
-MESHES = Path(__file__).resolve().parents[1] / ".." / "shared" / "meshes"
-needs_meshes = pytest.mark.skipif(not MESHES.is_dir(), reason=f"real meshes not found at {MESHES}")
+#: Three small real meshes vendored from pybullet_data (zlib license: tests/data/meshes/LICENSE).
+MESHES = Path(__file__).resolve().parent / "data" / "meshes"
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +184,6 @@ def test_render_many(scene, renderer):
     np.testing.assert_array_equal(depth[0], depth0)
 
 
-@needs_meshes
 @pytest.mark.parametrize(
     "file,up", [("table/table.obj", "z"), ("duck/duck.obj", "y"), ("kiva_shelf/pod_lowres.stl", "y")]
 )
@@ -262,7 +261,7 @@ def test_floor_faces_left_out(scene):
     p = np.array([[2.0, 2.0, 0.3]])
     assert surface_distance(scene, p, include_floor=True)[0] == pytest.approx(0.3, abs=1e-9)
     assert surface_distance(scene, p)[0] > 1.0
-    # a slab of 4 cm on the floor is all floor faces (SPEC 6 margin 0.05 m)
+    # a slab of 4 cm on the floor is all floor faces (the floor margin of 0.05 m, docs/method.md#risk)
     slab = trimesh.creation.box((1, 1, 0.04), transform=trimesh.transformations.translation_matrix((0, 0, 0.02)))
     wall = trimesh.creation.box((0.1, 1, 1), transform=trimesh.transformations.translation_matrix((3, 0, 0.5)))
     s = scenes.Scene("slab", trimesh.util.concatenate([slab, wall]), np.zeros((0, 3)), 0.0)
