@@ -46,7 +46,7 @@ def _user_precision(request):
 # ------------------------------------------------------------------------------ scheduling
 #: Files that run the quick protocol's experiment in this process: one xdist scope, so that they
 #: run on one worker and share its compiled functions (compiling is most of their time).
-SHARED_COMPILES = ("test_experiment.py", "test_sweep.py", "test_cli.py")
+SHARED_COMPILES = ("test_experiment.py", "test_sweep.py", "test_cli.py", "test_snapshots.py", "test_viewer.py")
 #: The name of their one scope.
 QUICK_SCOPE = "quick protocol"
 #: Scopes that start first, the slowest first (their times: docs/benchmarks.md, "The test suite's
@@ -83,3 +83,26 @@ def pytest_xdist_make_scheduler(config, log):
 
     config.option.loadscopereorder = False  # keep the order above, not xdist's by test count
     return ScopeScheduling(config, log)
+
+
+# ------------------------------------------------------------------------------ shared runs
+#: One view per stage on the quick config (its compiled functions), 4 candidates a step.
+PAIR_STEPS = ["protocol.stage1_views=1", "protocol.stage2_views=1", "protocol.stage1_candidates=4", "protocol.stage2_candidates=4"]
+
+
+@pytest.fixture(scope="session")
+def run_pair(tmp_path_factory):
+    """Two finished run directories sharing stage 1, ``(fisherrf, raem_fisherrf)``: the quick config with
+    one view per stage, run as a user's process runs it (x64 off). The viewer's and the snapshots' tests read them."""
+    from raem_jax.experiment import load_experiment_config, run_experiment
+
+    root = tmp_path_factory.mktemp("pair")
+    quick = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "quick.toml"
+    was = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        run_experiment(load_experiment_config(quick, [*PAIR_STEPS, 'policy.name="fisherrf"']), root / "fisherrf")
+        run_experiment(load_experiment_config(quick, PAIR_STEPS), root / "raem_fisherrf", stage1_from=root / "fisherrf")
+    finally:
+        jax.config.update("jax_enable_x64", was)
+    return root / "fisherrf", root / "raem_fisherrf"

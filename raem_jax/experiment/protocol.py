@@ -47,7 +47,7 @@ from ..gaussians import Gaussians
 from ..mapping import Mapper
 from ..ply import save_ply
 from ..policies import BETA1, BETA2, RaEMFisherRF, policy_mask
-from . import plots, rundir
+from . import plots, rundir, snapshots
 from .config import ExperimentConfig, ProtocolConfig, dump_experiment_config, load_run_config, stage1_policy, upgrade_record
 from .evaluation import Evaluator
 from .records import RunMetrics, SelectionRecord, StepRecord, phase_timer
@@ -124,6 +124,7 @@ class _Run:
         self.evaluate = Evaluator(config, self.scene, self.pc)
         self.mapper: Mapper | None = None
         self._gt = None
+        self.step_mask = None  # the mask M(p) the latest selection used, for its snapshot (snapshots.snapshot_of)
 
     @property
     def gt(self):
@@ -163,9 +164,14 @@ class _Run:
         write_frame(self.out / "frames", index, frame)
         return ms
 
-    def commit(self, record: StepRecord) -> None:
-        """Save the mapper after this step, then log the step (the commit point), then drop older states."""
+    def commit(self, record: StepRecord, *, snapshot: bool = True) -> None:
+        """Save the mapper and the map's snapshot after this step, then log the step (the commit point), then drop older states."""
         step = record.step
+        if snapshot:
+            g = self.mapper.gaussians
+            snap = snapshots.snapshot_of(step, g, self.evaluate.obstacles(g), self.scene.path, self.scene.floor_height, self.step_mask)
+            snapshots.write_snapshot(self.out, snap)
+        self.step_mask = None
         (self.out / rundir.STATE_DIR).mkdir(parents=True, exist_ok=True)
         self.mapper.save(rundir.state_path(self.out, step))
         if step == self.config.protocol.stage1_views:
@@ -291,6 +297,7 @@ class _Run:
                 self.out / "plots" / "uncertainty" / f"step_{step:03d}.png", before, after, frame.rgb,
                 title=f"step {step} (stage {stage}, {name}): the chosen view",
             )
+        self.step_mask = self.mask_of(policy if policy.masked else cfg.policy.policy("raem_fisherrf"), g)
         paper = RaEMFisherRF(beta1=BETA1, beta2=BETA2)
         selection = SelectionRecord(
             candidates={
@@ -316,6 +323,15 @@ class _Run:
         )  # fmt: skip
         return record, h_next
 
+    def mask_of(self, policy, g: Gaussians):
+        """``(policy, radii (K,), centers (M, 3))`` of the mask M(p) of a masked ``policy`` on ``g`` (as :func:`policies.policy_mask`)."""
+        from ..risk import environment_mask
+
+        obst = self.evaluate.obstacles(g)
+        radii = np.broadcast_to(np.asarray(policy.radii(g, self.scene.path, obst, self.pc), np.float64), (len(self.scene.path),))
+        mask = np.asarray(environment_mask(self.scene.path, g.means, radii, obstacle_mask=obst))
+        return policy, radii, np.asarray(g.means, np.float64)[mask]
+
     # ------------------------------------------------------------------ stage-1 reuse
     def reuse_stage1(self, source: Path) -> list[StepRecord]:
         """Start from the saved stage 1 of the run in ``source``; returns the copied records."""
@@ -329,9 +345,13 @@ class _Run:
             if png.is_file():
                 dst = self.out / "plots" / "uncertainty" / png.name
                 rundir.atomic_write(dst, lambda tmp, png=png: shutil.copyfile(png, tmp))
+        for r in records:  # the source's map snapshots (a source written before them has none)
+            snap = snapshots.snapshot_path(source, r.step)
+            if snap.is_file():
+                rundir.atomic_write(snapshots.snapshot_path(self.out, r.step), lambda tmp, snap=snap: shutil.copyfile(snap, tmp))
         for r in records[:-1]:
             rundir.append_step(self.out, r)
-        self.commit(records[-1])
+        self.commit(records[-1], snapshot=not snapshots.snapshot_path(self.out, records[-1].step).is_file())
         return records
 
     # ------------------------------------------------------------------ the end

@@ -6,6 +6,7 @@ Layout::
     frames/            captured views: rgb/*.png, depth/*.exr (float32 z-depth), frames.json (cameras)
     steps.jsonl        one JSON record per finished step (the initial view, then each selection)
     state/             the mapper after the latest step and after stage 1 (resume, stage-1 reuse)
+    maps/              a compact copy of the map after each step, for the viewer (snapshots.py)
     map.ply            the final map (3DGS layout)
     metrics.json       the evaluation of the final map
     plots/             risk along the path, masked environment, uncertainty images
@@ -49,7 +50,7 @@ METRICS_FILE = "metrics.json"
 STATE_DIR = "state"
 STAGE1_STATE = "stage1.mapper"
 #: What a run writes; ``--force`` removes these and nothing else.
-RUN_ENTRIES = (CONFIG_FILE, STEPS_FILE, STATE_DIR, "frames", "map.ply", METRICS_FILE, "plots")
+RUN_ENTRIES = (CONFIG_FILE, STEPS_FILE, STATE_DIR, "frames", "map.ply", METRICS_FILE, "plots", "maps")
 #: How an error that a fresh start would clear ends (the command line says ``--force`` instead).
 FORCE_HINT = "start it afresh with force=True"
 OTHER_OUT = "choose another output directory"
