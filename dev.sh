@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One-stop set-up and entry point: `bash dev.sh demo` runs the main job, `bash dev.sh test` the tests.
 # On a fresh Debian machine (Python 3.11, root) it installs the apt packages for offscreen EGL
-# rendering and python3-venv where missing, creates .venv and installs the package with its test extra.
+# rendering and python3-venv where missing (and chromium, for the viewer's browser test, with `test`),
+# creates .venv and installs the package with its test extra.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 VENV="${RAEM_VENV:-.venv}"
@@ -49,7 +50,7 @@ case "$cmd" in
   demo) setup; exec "$VENV/bin/raem" demo "$@" ;;
   # one pytest worker per core (RAEM_TEST_WORKERS to change it, 0 for none); a test file stays on one
   # worker, so its module fixtures and compiled shapes are made once
-  test) setup; exec "$VENV/bin/python" -m pytest -n "${RAEM_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
+  test) setup; command -v dpkg >/dev/null 2>&1 && apt_install chromium; exec "$VENV/bin/python" -m pytest -n "${RAEM_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
   lint) setup; exec "$VENV/bin/ruff" check . "$@" ;;
   bench) setup; for b in benchmarks/bench_*.py; do "$VENV/bin/python" "$b" "$@"; done ;;
   *) echo "usage: bash dev.sh {demo|test|lint|setup|bench} [args...]" >&2; exit 2 ;;

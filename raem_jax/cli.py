@@ -1,4 +1,4 @@
-"""The ``raem`` command line: ``raem run``, ``demo``, ``risk``, ``sweep``, ``report`` (argparse subcommands).
+"""The ``raem`` command line: ``raem run``, ``demo``, ``risk``, ``sweep``, ``report``, ``view`` (argparse subcommands).
 
 - ``raem run CONFIG [--out DIR] [--set key=value ...] [--force] [--stage1-from DIR]`` runs the
   staged experiment of SPEC 9 (:func:`raem_jax.experiment.run_experiment`) into a run directory
@@ -10,6 +10,8 @@
 - ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N]`` runs a sweep file
   (:mod:`raem_jax.sweep`); ``raem report DIR ... [--out DIR]`` writes its tables and plots
   (:mod:`raem_jax.report`).
+- ``raem view RUN_DIR [OTHER_RUN_DIR] [--port N] [--host H]`` shows a finished run, or two sharing
+  stage 1, in 3D in a browser (:mod:`raem_jax.viewer`, ``docs/viewer.md``) until Ctrl-C.
 - ``raem risk MAP.ply --path PATH.csv`` prints the risk table (alpha_k, the AV@R-closest Gaussian,
   r_mask, the masked count) of a 3DGS PLY made by any tool, anisotropic covariances included.
 
@@ -25,6 +27,7 @@ import os
 import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -370,6 +373,45 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ raem view
+def _view(args: argparse.Namespace) -> int:
+    from .viewer import check_comparable, check_port, load_run, serve
+
+    if len(args.runs) > 2:
+        raise ValueError(f"raem view shows one run directory or compares two, got {len(args.runs)}")
+    check_port(args.host, args.port)  # before reading the runs: a port in use is known at once
+    runs = [load_run(d) for d in args.runs]
+    if len(runs) == 2:
+        check_comparable(*runs)
+    viewer = serve(runs, host=args.host, port=args.port)
+    host = "localhost" if args.host in ("localhost", "127.0.0.1", "::1") else args.host
+    print(f"raem view: http://{host}:{viewer.port} ({', '.join(r.label for r in runs)}; Ctrl-C to stop)", flush=True)
+    stop = threading.Event()
+    main_thread = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if main_thread else None  # `kill` ends it as Ctrl-C does
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+        if main_thread:
+            signal.signal(signal.SIGTERM, old)
+    print("raem view: stopped", file=sys.stderr)
+    return 0
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number from 0 to 65535, got {v}")
+    return v
+
+
 # ------------------------------------------------------------------------------------ parser
 def _finite_float(text: str) -> float:
     try:
@@ -384,7 +426,7 @@ def _finite_float(text: str) -> float:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raem", description="Risk-aware active view acquisition (RaEM + FisherRF) on Gaussian maps.")
     parser.add_argument("--version", action="version", version=f"raem {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk,sweep,report}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,demo,risk,sweep,report,view}")
 
     run = sub.add_parser("run", help="run the staged experiment of a config (SPEC 9) into a run directory",
                          description="Run the staged risk-aware NBV experiment of CONFIG into a run directory; "
@@ -442,6 +484,15 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("dirs", metavar="DIR", nargs="+", help="sweep output directories or run directories")
     report.add_argument("--out", metavar="DIR", help="where to write (default: the first DIR's report/)")
     report.set_defaults(func=_report)
+
+    view = sub.add_parser("view", help="a finished run (or two sharing stage 1) in 3D in a browser",
+                          description="Serve a 3D view of a finished run directory: the map, the path and its risk, the mask, "
+                          "and per step the candidates, their scores, the chosen and the captured views. With two run "
+                          "directories that share stage 1, both side by side or one at a time. See docs/viewer.md.")
+    view.add_argument("runs", metavar="RUN_DIR", nargs="+", help="a finished run directory; a second one to compare with it")
+    view.add_argument("--port", type=_port, default=8080, help="the port to serve on (default 8080)")
+    view.add_argument("--host", default="localhost", help="the interface to listen on (default localhost; 0.0.0.0 for every one)")
+    view.set_defaults(func=_view)
     return parser
 
 
