@@ -115,19 +115,19 @@ def test_a_run_view_is_the_runs_own_records(run_pair):
             np.testing.assert_allclose(s.alpha_rgb, np.array([red_to_green(x)[:3] for x in t]) * 255, atol=0.5)
             # the chosen frustum is the recorded choice, the candidates are the recorded ones with their scores
             chosen = np.array([_position(p["w2c"]) for p in r["chosen_poses"]])
-            np.testing.assert_allclose(s.chosen.positions, chosen, atol=1e-9)
+            np.testing.assert_allclose(s.chosen.positions, chosen, rtol=0, atol=1e-6)  # the poses are float32 rotations: inverse and -R^T t agree to 1e-7
             if r["step"] == 0:
                 assert s.candidates is None and s.choice is None and s.mask_radii is None and s.before is None
             else:
                 assert s.choice == r["choice"] and len(s.candidates) == len(r["scores"])
-                np.testing.assert_allclose(s.candidates.positions[s.choice], chosen[0], atol=1e-9)
+                np.testing.assert_allclose(s.candidates.positions[s.choice], chosen[0], rtol=0, atol=1e-6)
                 best = int(np.nanargmax(np.where(np.isfinite(s.scores), s.scores, -np.inf)))
                 assert s.candidates.rgb[best].tolist() == np.round(np.array(colormaps["viridis"](1.0)[:3]) * 255).tolist()
                 assert s.before is view.steps[r["step"] - 1].map
                 assert len(s.mask_radii) == len(view.path) and s.mask_policy.startswith("raem_fisherrf")
             # the captured views so far are the frames' cameras, in order
             n = sum(len(x["chosen_poses"]) for x in records[: r["step"] + 1])
-            np.testing.assert_allclose(s.captured.positions, [_position(c["camera"]["w2c"]) for c in frames[:n]], atol=1e-9)
+            np.testing.assert_allclose(s.captured.positions, [_position(c["camera"]["w2c"]) for c in frames[:n]], rtol=0, atol=1e-6)
             assert s.map.means.shape == (r["num_gaussians"], 3) and s.map.obstacle.sum() == r["obstacle_gaussians"]
         # the last step's map is map.ply, all of it
         np.testing.assert_allclose(view.steps[-1].map.means, np.asarray(load_ply(run / "map.ply").means), atol=1e-6)
