@@ -19,6 +19,8 @@ The package follows the computation:
 * ``_scores`` -- EIG scores without diagonals: the contracted score as a per-pixel density, in
   two forward traversals;
 * ``_views`` -- batches of views: stacking, fixed-size compiled chunks, strips;
+* ``_variance`` -- the expected reduction of a weighted posterior variance by a view (the
+  risk-targeted view policy's score, ``docs/policies.md``), from the view's diagonal;
 * this module -- the checked public functions (``__all__``).
 
 Only active Gaussians in front of the camera reach a tile list; every other one gets 0.
@@ -48,6 +50,7 @@ from ..gaussians import Gaussians
 from ..rendering import render_features, resolve_pair_capacity
 from ._moments import N_PARAMS, pack_parameters, unpack_parameters, view_diagonal, view_score_shares
 from ._scores import view_score_total
+from ._variance import view_variance_reduction
 from ._views import CONCURRENT_CHUNKS, DEFAULT_CHUNK, as_stacked, canonical_camera, kept_gaussians, map_chunks, strips
 
 #: FisherRF's EIG prior lambda, relative to ``J^T J`` (the module docstring): the paper's default.
@@ -66,6 +69,7 @@ __all__ = [
     "pack_parameters",
     "uncertainty_image",
     "unpack_parameters",
+    "variance_reduction_scores",
     "view_fisher_diagonal",
 ]
 
@@ -91,6 +95,12 @@ def _view_diagonal_jit(gaussians, camera, depth_weight, pair_cap, with_depth):
 def _chunk_diagonals(gaussians, cameras, depth_weight, pair_cap, with_depth):
     """Packed diagonals (c, N, 8) of a fixed-size chunk of stacked views, one after the other."""
     return jax.lax.map(lambda c: view_diagonal(gaussians, c, depth_weight, pair_cap, with_depth), cameras)
+
+
+@functools.partial(jax.jit, static_argnames=("pair_cap", "with_depth"))
+def _chunk_variance_reductions(gaussians, cameras, prior, sens, depth_weight, pair_cap, with_depth):
+    """Variance reductions (c,) of a fixed-size chunk of stacked views, one after the other."""
+    return jax.lax.map(lambda c: view_variance_reduction(gaussians, c, prior, sens, depth_weight, pair_cap, with_depth), cameras)
 
 
 # ---------------------------------------------------------------------------------- checks
@@ -277,3 +287,55 @@ def uncertainty_image(
     u = jnp.mean(inv, -1)
     _, image = render_features(gaussians, camera, u[:, None], pair_capacity=pair_capacity)
     return image[..., 0]
+
+
+def variance_reduction_scores(
+    gaussians: Gaussians,
+    cameras: Camera | Sequence[Camera],
+    h_train: Gaussians,
+    sensitivity: Gaussians,
+    *,
+    lam: float = LAM,
+    depth_weight: float = 0.0,
+    scale: float = 1.0,
+    chunk: int = DEFAULT_CHUNK,
+    pair_capacity: int | None = None,
+) -> Float[Array, " c"]:
+    """Expected reduction ``dV(x) = sum_j S_j (1 / P_j - 1 / (P_j + H(x)_j))`` of a weighted variance, per candidate.
+
+    ``P_j = H_train_j + lambda`` is the diagonal precision of the captured views and ``S`` the
+    weights of the variance ``sum_j S_j / P_j`` (the risk-targeted policy's
+    :func:`raem_jax.risk.risk_sensitivity`); ``H(x)`` is candidate x's diagonal
+    (:func:`view_fisher_diagonal`), computed only over the tiles of the Gaussians with some
+    ``S_j > 0`` (:mod:`._variance`). Units: those of ``S`` (m^2 for the risk's variance).
+
+    **Arguments:**
+
+    - ``gaussians``: the map.
+    - ``cameras``: the candidate views: a list of cameras, a stacked camera or one camera.
+    - ``h_train``: ``H_train`` from :func:`accumulate` on the same map.
+    - ``sensitivity``: a ``gaussians``-shaped pytree of the weights ``S_j >= 0`` (inactive slots ignored).
+    - ``lam``: the prior lambda > 0 (relative to ``J^T J``, module docstring).
+    - ``depth_weight``, ``scale``, ``chunk``, ``pair_capacity``: as for :func:`eig_scores`.
+
+    **Returns:** the reductions, shape (C,), one per candidate in order (>= 0).
+    """
+    fn = "variance_reduction_scores"
+    check_gaussians(fn, gaussians)
+    _check_lam(fn, lam)
+    for name, tree in (("h_train", h_train), ("sensitivity", sensitivity)):
+        if not isinstance(tree, Gaussians) or tree.means.shape != gaussians.means.shape:
+            raise ValueError(f"{fn}: {name} must be a Gaussians-shaped pytree of capacity {gaussians.capacity}")
+    sens = pack_parameters(sensitivity).astype(gaussians.dtype)
+    if not is_traced(sens) and not bool(jnp.all(jnp.isfinite(sens) & (sens >= 0))):
+        raise ValueError(f"{fn}: sensitivity must be non-negative and finite")
+    sens = sens * gaussians.mask[:, None]
+    cams = as_stacked(fn, cameras)
+    if scale != 1.0:
+        cams = cams.scaled(scale)
+    cams = canonical_camera(cams, gaussians.dtype)
+    dw = _check_depth_weight(fn, depth_weight)
+    cap = resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+    prior = pack_parameters(h_train).astype(gaussians.dtype) + lam
+    parts = map_chunks(lambda c, _: _chunk_variance_reductions(gaussians, c, prior, sens, dw, cap, dw > 0), cams, chunk, fn_name=fn)
+    return jnp.concatenate(parts)[: cams.batch_shape[0]]

@@ -16,6 +16,7 @@ indices for its coefficients.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -32,6 +33,7 @@ __all__ = [
     "pack_parameters",
     "unpack_parameters",
     "binned_view",
+    "cull_tiles",
     "slot_moment_sums",
     "view_diagonal",
     "view_score_shares",
@@ -141,24 +143,46 @@ def _moment_slot_fn(n_feat: int, depth_weight, contract: bool = False):
     return slot_fn
 
 
-def binned_view(gaussians: Gaussians, camera: Camera, pair_cap: int, with_depth: bool):
-    """A view's splats, its 8 x 8 tile lists and the composited outputs' features (rgb[, z])."""
+def cull_tiles(bins, keep: Float[Array, " n"]):
+    """The tile lists with every tile that lists no ``keep`` Gaussian emptied (its count set to 0).
+
+    A Gaussian's diagonal is a sum over the pixels of its own tiles, and each of those tiles keeps
+    its whole list, so the kept Gaussians' diagonals are exact; the traversals skip the emptied
+    tiles (blocks of empty lists end at once). The other Gaussians' entries are then partial.
+    """
+    hit = (keep[bins.gaussian] > 0).astype(jnp.int32)
+    before = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(hit)])
+    n_pairs = hit.shape[0]
+    lo = jnp.clip(bins.start, 0, n_pairs)
+    hi = jnp.clip(bins.start + bins.count, 0, n_pairs)
+    listed = before[hi] - before[lo] > 0
+    return eqx.tree_at(lambda b: b.count, bins, jnp.where(listed, bins.count, 0))
+
+
+def binned_view(gaussians: Gaussians, camera: Camera, pair_cap: int, with_depth: bool, keep=None):
+    """A view's splats, its 8 x 8 tile lists and the composited outputs' features (rgb[, z]).
+
+    With ``keep`` (N,), only the tiles that list a kept Gaussian keep their lists (:func:`cull_tiles`).
+    """
     proj = project(gaussians, camera)
     bins = bin_tiles(proj, camera.width, camera.height, pair_cap, tile=FINE_TILE)
+    if keep is not None:
+        bins = cull_tiles(bins, keep)
     feats = jnp.concatenate([gaussians.rgb] + ([proj.depth[:, None]] if with_depth else []), -1)
     return proj, bins, feats
 
 
-def _reverse_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, inv):
+def _reverse_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, inv, keep=None):
     """The moment pass of one view: ``(proj, rows)``, rows the per-Gaussian sums of the slot rows.
 
     A forward traversal records every pixel's final transmittance; the reverse traversal reduces
     the slot moments of :func:`_moment_slot_fn`: all of them (N, moments) when ``inv`` is None, or
     (N, 1) contracted with :func:`moment_weights` of ``inv`` (``1 / (H_train + lambda)`` per packed
-    parameter). Traceable, ``camera`` unbatched.
+    parameter). ``keep`` (N,): only the tiles of those Gaussians are traversed (:func:`cull_tiles`;
+    the other Gaussians' rows are then partial). Traceable, ``camera`` unbatched.
     """
     dtype = gaussians.dtype
-    proj, bins, feats = binned_view(gaussians, camera, pair_cap, with_depth)
+    proj, bins, feats = binned_view(gaussians, camera, pair_cap, with_depth, keep)
     n_feat = feats.shape[1]
     _, trav, _ = forward_traversal(proj, feats, bins, chunk=FORWARD_CHUNK)
     dw = jnp.asarray(depth_weight, dtype)
@@ -172,14 +196,17 @@ def _reverse_moments(gaussians: Gaussians, camera: Camera, depth_weight, pair_ca
     return proj, jnp.where(proj.valid[:, None], rows, 0.0)
 
 
-def slot_moment_sums(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool):
+def slot_moment_sums(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, keep=None):
     """One view's projection and per-Gaussian moment sums (N, moments) (traceable, unbatched)."""
-    return _reverse_moments(gaussians, camera, depth_weight, pair_cap, with_depth, None)
+    return _reverse_moments(gaussians, camera, depth_weight, pair_cap, with_depth, None, keep)
 
 
-def view_diagonal(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool):
-    """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched)."""
-    proj, rows = slot_moment_sums(gaussians, camera, depth_weight, pair_cap, with_depth)
+def view_diagonal(gaussians: Gaussians, camera: Camera, depth_weight, pair_cap: int, with_depth: bool, keep=None):
+    """Packed (N, 8) Fisher diagonal of one view (traceable; ``camera`` unbatched).
+
+    With ``keep`` (N,) the diagonal is exact for the kept Gaussians only (:func:`cull_tiles`).
+    """
+    proj, rows = slot_moment_sums(gaussians, camera, depth_weight, pair_cap, with_depth, keep)
     # H_j = sum over the layout's entries (theta, theta', k) of scale * M_k J_(theta j) J_(theta' j)
     jac = image_jacobian(camera, proj)
     entries = moment_layout(jnp.asarray(depth_weight, gaussians.dtype), with_depth)[1]

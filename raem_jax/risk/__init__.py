@@ -30,8 +30,9 @@ Choices the SPEC leaves open, made here:
 
 The package: ``_validate`` (the eager argument checks, shared with :mod:`raem_jax.metrics`),
 ``_stats`` (signed-distance statistics per pair), ``_search`` (the exact pruned search for the
-minimum over Gaussians and its brute-force twin), and this module's public functions
-(``__all__``).
+minimum over Gaussians and its brute-force twin), ``_soft`` (the soft-minimum risk and its
+closed-form gradient, the risk-targeted view policy's sensitivity: ``docs/policies.md``), and this
+module's public functions (``__all__``).
 
 **Gaussians in, covariances kept.** :func:`path_risk`, :func:`environment_mask` and
 :func:`raem_jax.metrics.closest_distance` take a :class:`~raem_jax.gaussians.Gaussians` in place
@@ -56,6 +57,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 from .._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints, check_positive_int, pow2_ceil, pow2_floor
 from ..gaussians import Gaussians
 from ._search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
+from ._soft import soft_pairs, soft_reduce, waypoint_chunk
 from ._stats import distance_stats, gaussian_params, kappa_of
 from ._validate import (
     as_dtype,
@@ -76,6 +78,7 @@ __all__ = [
     "BETA1",
     "BETA2",
     "EPS",
+    "TAU",
     "avar",
     "distance_stats",
     "environment_mask",
@@ -87,11 +90,18 @@ __all__ = [
     "masking_radius",
     "obstacle_mask",
     "path_risk",
+    "risk_sensitivity",
+    "soft_path_risk",
+    "soft_risk_gradient",
+    "soft_risk_variance",
     "value_at_risk",
 ]
 
 #: The paper's defaults: the AV@R confidence level, and RaEM's radius ``beta1 exp(-beta2 alpha)``.
 EPS, BETA1, BETA2 = 0.1, 0.2, 1.0
+#: Temperature (m) of the soft-minimum risk (:func:`soft_path_risk`): about one splat's scale, so
+#: that the Gaussians within a few centimeters of the closest share its gradient.
+TAU = 0.02
 
 
 # --------------------------------------------------------------------------- elementwise risk
@@ -363,3 +373,137 @@ def _environment_mask_jit(p, m, r, valid, *, n_chunk):
 
     inside = lax.map(per_chunk, row_chunks(m, n_chunk)).reshape(-1)[: m.shape[0]]
     return inside & valid
+
+
+# --------------------------------------------------------------------------- soft-minimum risk
+
+
+def _soft_args(fn: str, waypoints, gaussians, eps, tau, obstacle_mask):
+    """Checked ``(p, means, sigma, valid, kappa, tau)`` of the soft-minimum functions, in the map's dtype."""
+    from .._checks import check_gaussians, check_number
+
+    check_gaussians(fn, gaussians)
+    dt = gaussians.dtype
+    p = check_points(fn, "waypoints", waypoints)
+    e = check_scalar(fn, "eps", check_eps(fn, eps))
+    t = check_number(fn, "tau", tau, lo=0.0, lo_open=True)
+    valid = check_mask(fn, "obstacle_mask", obstacle_mask, gaussians.capacity) & gaussians.active_bool
+    return as_dtype(p, dt), gaussians.means, gaussians.sigmas, valid, kappa_of(as_dtype(e, dt)), jnp.asarray(t, dt)
+
+
+def soft_path_risk(
+    waypoints: Waypoints,
+    gaussians: Gaussians,
+    eps: ArrayLike = EPS,
+    *,
+    tau: float = TAU,
+    obstacle_mask: ObstacleMask | None = None,
+) -> Float[Array, " k"]:
+    """Soft-minimum risk ``alpha_k = -tau log sum_i exp(-a_ik / tau)``, ``a_ik = ||mu_i - p_k|| - kappa sigma_i``.
+
+    The sum runs over the obstacle Gaussians (``obstacle_mask`` and active); sigma_i is the isotropic
+    scale ``exp(log_scale_i)`` (an anisotropic map's mean scale, the one the Fisher diagonal has).
+    ``min_i a_ik - tau log n <= alpha_k <= min_i a_ik``; as ``tau -> 0`` it is :func:`path_risk`'s
+    minimum. A waypoint without obstacles gets +inf.
+
+    **Arguments:**
+
+    - ``waypoints``: the path (K, 3), meters.
+    - ``gaussians``: the map.
+    - ``eps``: AV@R confidence level in (0, 1).
+    - ``tau``: the temperature (m), > 0.
+    - ``obstacle_mask``: bool (N,): the obstacle Gaussians (:func:`obstacle_mask`).
+
+    **Returns:** alpha (K,) in meters, in the map's dtype.
+    """
+    p, m, s, valid, kap, t = _soft_args("soft_path_risk", waypoints, gaussians, eps, tau, obstacle_mask)
+    if p.shape[0] == 0:
+        return jnp.zeros((0,), m.dtype)
+    return soft_reduce(p, m, s, valid, kap, t, None, k_chunk=waypoint_chunk(p.shape[0], m.shape[0]), what="alpha")
+
+
+def soft_risk_gradient(
+    waypoints: Waypoints,
+    gaussians: Gaussians,
+    eps: ArrayLike = EPS,
+    *,
+    tau: float = TAU,
+    obstacle_mask: ObstacleMask | None = None,
+) -> tuple[Float[Array, " k"], Float[Array, "k n 3"], Float[Array, "k n"]]:
+    """The soft-minimum risk and its gradient per waypoint, closed form (materializes K x N: small problems).
+
+    ``d alpha_k / d mu_i = s_ik (mu_i - p_k) / ||mu_i - p_k||`` and
+    ``d alpha_k / d log_scale_i = -s_ik kappa sigma_i``, with ``s_ik = exp(-(a_ik - alpha_k) / tau)``
+    the softmax weights (0 off the obstacles); every other parameter's gradient is 0. Arguments as
+    :func:`soft_path_risk`.
+
+    **Returns:** ``(alpha (K,), d alpha / d means (K, N, 3), d alpha / d log_scales (K, N))``.
+    """
+    p, m, s, valid, kap, t = _soft_args("soft_risk_gradient", waypoints, gaussians, eps, tau, obstacle_mask)
+    alpha, w, u = soft_pairs(p, m, s, valid, kap, t)
+    return alpha, w[..., None] * u, -w * (kap * s)[None]
+
+
+def risk_sensitivity(
+    waypoints: Waypoints,
+    gaussians: Gaussians,
+    weights: Real[ArrayLike, " k"] | NestedList,
+    eps: ArrayLike = EPS,
+    *,
+    tau: float = TAU,
+    obstacle_mask: ObstacleMask | None = None,
+) -> Gaussians:
+    """The weighted squared gradient ``S_j = sum_k w_k g_kj^2`` of the soft-minimum risk, per map parameter.
+
+    ``g_k`` is :func:`soft_risk_gradient`'s; the sum is chunked over waypoints. With
+    ``P_j`` a diagonal precision, ``sum_k w_k V_k = sum_j S_j / P_j`` (:func:`soft_risk_variance`).
+
+    **Arguments:** as :func:`soft_path_risk`, and ``weights`` (K,) >= 0 (+inf not allowed; a weight
+    of a waypoint without obstacles does not matter: its gradient is 0).
+
+    **Returns:** a ``gaussians``-shaped pytree holding ``S`` in ``means`` (N, 3) and ``log_scales``
+    (N,), and 0 in every other parameter (``active`` passed through), so that it lines up with the
+    Fisher diagonals parameter by parameter (:func:`raem_jax.fisher.pack_parameters`).
+    """
+    fn = "risk_sensitivity"
+    p, m, s, valid, kap, t = _soft_args(fn, waypoints, gaussians, eps, tau, obstacle_mask)
+    w = real_array(fn, "weights", weights)
+    if w.shape != (p.shape[0],):
+        raise ValueError(f"{fn}: weights must have shape ({p.shape[0]},) (one per waypoint), got {tuple(w.shape)}")
+    w = check_values(fn, "weights", w, lambda xp, a: ~(xp.isfinite(a) & (a >= 0)), "must be non-negative and finite")
+    if p.shape[0] == 0:
+        s_mu, s_ls = jnp.zeros_like(m), jnp.zeros_like(s)
+    else:
+        s_mu, s_ls = soft_reduce(p, m, s, valid, kap, t, as_dtype(w, m.dtype), k_chunk=waypoint_chunk(p.shape[0], m.shape[0]), what="sensitivity")
+    zeros = lambda x: None if x is None else jnp.zeros_like(x)  # noqa: E731
+    return Gaussians(s_mu, s_ls, jnp.zeros_like(s), jnp.zeros_like(gaussians.rgb), gaussians.active, zeros(gaussians.log_scales_xyz), zeros(gaussians.quats))
+
+
+def soft_risk_variance(
+    waypoints: Waypoints,
+    gaussians: Gaussians,
+    precision: Gaussians,
+    eps: ArrayLike = EPS,
+    *,
+    tau: float = TAU,
+    obstacle_mask: ObstacleMask | None = None,
+) -> Float[Array, " k"]:
+    """Posterior variance of each waypoint's soft-minimum risk, ``V_k = sum_j g_kj^2 / P_j`` (m^2).
+
+    The delta-method variance of alpha_k under independent parameter errors of precision ``P_j``
+    (for instance ``H_train + lambda``, the Fisher precision of the captured views). Only the means
+    and log scales enter (every other ``g_kj`` is 0). Arguments as :func:`soft_path_risk`, and
+    ``precision``: a ``gaussians``-shaped pytree, positive in ``means`` and ``log_scales``.
+
+    **Returns:** V (K,), 0 where a waypoint has no obstacle.
+    """
+    fn = "soft_risk_variance"
+    p, m, s, valid, kap, t = _soft_args(fn, waypoints, gaussians, eps, tau, obstacle_mask)
+    if not isinstance(precision, Gaussians) or precision.means.shape != m.shape:
+        raise ValueError(f"{fn}: precision must be a Gaussians-shaped pytree of capacity {gaussians.capacity}")
+    p_mu, p_ls = as_dtype(precision.means, m.dtype), as_dtype(precision.log_scales, m.dtype)
+    for name, x in (("precision.means", p_mu), ("precision.log_scales", p_ls)):
+        check_values(fn, name, x, lambda xp, a: ~(xp.isfinite(a) & (a > 0)), "must be positive and finite")
+    if p.shape[0] == 0:
+        return jnp.zeros((0,), m.dtype)
+    return soft_reduce(p, m, s, valid, kap, t, (p_mu, p_ls), k_chunk=waypoint_chunk(p.shape[0], m.shape[0]), what="variance")
