@@ -18,6 +18,11 @@ scores, mask_size, fallback)``:
 ``raem_ray_entropy``   the same with only the masked Gaussians' weights, renormalized among them
 ``random``             uniform random scores (``key``)
 ``oracle``             a diagnostic: the lowest true W2 among a subset of candidates (:class:`Oracle`)
+``risk_eig``           this project's risk-targeted score: the expected fall of the soft-minimum
+                       risk's variance, mixed with the unseen space near the path (:class:`RiskEIG`)
+``risk_eig_variance``  its variance term alone (``mix = 0``)
+``risk_eig_coverage``  its coverage term alone (``mix = 1``)
+``risk_eig_s1``        ``risk_eig`` from the first view on (it runs its own stage 1)
 =====================  =========================================================================
 
 Masks are built by :mod:`raem_jax.risk` over obstacle Gaussians only (active, above
@@ -41,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
-from . import fisher, risk
+from . import fisher, risk, unseen
 from ._checks import Waypoints, check_gaussians, check_number, check_positive_int
 from .camera import Camera
 from .gaussians import Gaussians
@@ -54,7 +59,12 @@ __all__ = [
     "EPS",
     "LAM",
     "ORACLE_SUBSET",
+    "PRUNE",
     "RADIUS",
+    "RiskEIG",
+    "RiskEIGCoverage",
+    "RiskEIGStage1",
+    "RiskEIGVariance",
     "EMPTY_MASK",
     "ENTROPY_NOISE",
     "GroundTruth",
@@ -130,12 +140,17 @@ class GroundTruth(NamedTuple):
 class TrainState(NamedTuple):
     """What the policies know of training: H_train on the current map and the captured views.
 
-    ``ground_truth`` is given to the ``oracle`` diagnostic only (:class:`GroundTruth`).
+    ``ground_truth`` is given to the ``oracle`` diagnostic only (:class:`GroundTruth`). ``depths``:
+    the captured views' z-depth images (V, H, W), meters, 0 = no hit, in the order of ``cameras``
+    (the ``risk_eig`` coverage reads them). ``path``: the waypoints the selection is for;
+    :func:`select` sets it to its own ``path``.
     """
 
     h_train: Gaussians | None
     cameras: Camera | None
     ground_truth: GroundTruth | None = None
+    depths: Float[np.ndarray, "v h w"] | None = None
+    path: Waypoints | None = None
 
 
 #: Why a masked policy scored with its unmasked score instead (:attr:`Selection.fallback`).
@@ -168,12 +183,15 @@ def train_state(
     gaussians: Gaussians,
     cameras: Camera | Sequence[Camera],
     *,
+    depths: Float[np.ndarray, "v h w"] | None = None,
     depth_weight: float = 0.0,
     chunk: int = fisher.DEFAULT_CHUNK,
 ) -> TrainState:
-    """The training state of the captured ``cameras`` on the current map (H_train summed over them)."""
+    """The training state of the captured ``cameras`` on the current map (H_train summed over them),
+    with their captured z-depth images ``depths`` (V, H, W) when given."""
     cams = fisher.as_stacked("train_state", cameras)
-    return TrainState(fisher.accumulate(gaussians, cams, depth_weight=depth_weight, chunk=chunk), cams)
+    h_train = fisher.accumulate(gaussians, cams, depth_weight=depth_weight, chunk=chunk)
+    return TrainState(h_train, cams, depths=None if depths is None else np.asarray(depths))
 
 
 # ---------------------------------------------------------------------------------- ray entropy
@@ -302,15 +320,20 @@ class Policy:
         return " ".join([self.name, ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.params.items())]).strip()
 
 
+def _h_train(policy: Policy, gaussians: Gaussians, state: TrainState | None, config: PolicyConfig) -> Gaussians:
+    """H_train of the state, accumulated from its captured cameras when it has none."""
+    if state is None or (state.h_train is None and state.cameras is None):
+        raise ValueError(f"select: policy {policy.name!r} needs a TrainState with h_train or the captured cameras")
+    if state.h_train is not None:
+        return state.h_train
+    return train_state(gaussians, state.cameras, depth_weight=config.depth_weight, chunk=config.chunk).h_train
+
+
 class _EIG(Policy):
     """FisherRF's expected information gain (:func:`raem_jax.fisher.eig_scores`)."""
 
     def score(self, gaussians, cameras, state, key, mask, config):
-        if state is None or (state.h_train is None and state.cameras is None):
-            raise ValueError(f"select: policy {self.name!r} needs a TrainState with h_train or the captured cameras")
-        h_train = state.h_train
-        if h_train is None:
-            h_train = train_state(gaussians, state.cameras, depth_weight=config.depth_weight, chunk=config.chunk).h_train
+        h_train = _h_train(self, gaussians, state, config)
         return fisher.eig_scores(
             gaussians, cameras, h_train, lam=config.lam, mask=mask, depth_weight=config.depth_weight,
             scale=config.scale, chunk=config.chunk,
@@ -481,6 +504,122 @@ class Oracle(Policy):
         return jnp.asarray(scores, gaussians.dtype)
 
 
+#: Sensitivities below this fraction of the largest are dropped from the ``risk_eig`` variance term
+#: (:meth:`RiskEIG.sensitivity`), so that its diagonals traverse only the tiles of the Gaussians
+#: that matter (the dropped share of the score is below ``PRUNE`` per parameter).
+PRUNE = 1e-12
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskEIG(Policy):
+    """This project's risk-targeted score: how much a view would tighten the risk estimate, and the unseen space it would see.
+
+    The variance term is the expected fall of the risk-weighted variance of the soft-minimum risk
+    (``docs/policies.md``): with ``alpha_k`` the soft minimum over obstacle Gaussians (temperature
+    ``tau``, :func:`raem_jax.risk.soft_path_risk`), ``g_k`` its gradient in the means and log scales,
+    ``w_k = exp(-beta2 alpha_k)`` and ``P = H_train + lambda``,
+
+        dV(x) = sum_k w_k sum_j g_kj^2 (1 / P_j - 1 / (P_j + H(x)_j))
+
+    (:func:`raem_jax.fisher.variance_reduction_scores` of :func:`raem_jax.risk.risk_sensitivity`).
+    The coverage term is the candidate's share of rays crossing space within ``coverage_radius``
+    of the path that no captured view observed, before the map's first rendered surface
+    (:func:`raem_jax.unseen.coverage_scores`, voxels of ``voxel`` m, ``rays`` x ``rays`` rays). Each
+    term is divided by its largest value over the candidates (a term that is 0 everywhere stays
+    0) and the score is ``(1 - mix) dV / max dV + mix cov / max cov``. It shares stage 1 with the
+    other policies (FisherRF's); :class:`RiskEIGStage1` runs its own.
+    """
+
+    name = "risk_eig"
+    stage1 = "fisherrf"
+    tau: float = risk.TAU
+    beta2: float = BETA2
+    mix: float = 0.5
+    coverage_radius: float = unseen.RADIUS
+    voxel: float = unseen.VOXEL
+    rays: int = unseen.RAYS
+
+    def __post_init__(self):
+        fn = type(self).__name__
+        check_number(fn, "tau", self.tau, lo=0.0, lo_open=True)
+        check_number(fn, "beta2", self.beta2, lo=0.0)
+        check_number(fn, "mix", self.mix, lo=0.0, hi=1.0)
+        check_number(fn, "coverage_radius", self.coverage_radius, lo=0.0, lo_open=True)
+        check_number(fn, "voxel", self.voxel, lo=0.0, lo_open=True)
+        check_positive_int(fn, "rays", self.rays)
+
+    @property
+    def column(self) -> str:
+        """The name alone at the defaults, else with the parameters that differ."""
+        default = type(self)()
+        changed = {k: v for k, v in self.params.items() if v != getattr(default, k)}
+        return " ".join([self.name, ",".join(f"{k}={v:g}" for k, v in changed.items())]).strip()
+
+    def _state(self, state: TrainState | None, *, depths: bool):
+        if state is None or state.path is None:
+            raise ValueError(f"select: policy {self.name!r} needs the path (TrainState.path, set by select)")
+        if depths and (state.cameras is None or state.depths is None):
+            raise ValueError(f"select: policy {self.name!r} needs the captured cameras and their depth images (TrainState.depths)")
+
+    def sensitivity(self, gaussians: Gaussians, path, config: PolicyConfig) -> Gaussians:
+        """``S_j = sum_k w_k g_kj^2`` over the obstacle Gaussians, below :data:`PRUNE` of its largest set to 0."""
+        obstacles = risk.obstacle_mask(gaussians, config.floor_height, margin=config.floor_margin, min_opacity=config.min_opacity)
+        alpha = risk.soft_path_risk(path, gaussians, config.eps, tau=self.tau, obstacle_mask=obstacles)
+        w = jnp.where(jnp.isfinite(alpha), jnp.exp(-self.beta2 * jnp.where(jnp.isfinite(alpha), alpha, 0.0)), 0.0)
+        s = risk.risk_sensitivity(path, gaussians, w, config.eps, tau=self.tau, obstacle_mask=obstacles)
+        top = max(float(jnp.max(s.means)), float(jnp.max(s.log_scales)))
+        return jax.tree.map(lambda x: jnp.where(x >= PRUNE * top, x, 0.0), s) if top > 0 else s
+
+    def variance_term(self, gaussians, cameras, state, config) -> Float[Array, " c"]:
+        """dV(x) per candidate (m^2)."""
+        self._state(state, depths=False)
+        return fisher.variance_reduction_scores(
+            gaussians, cameras, _h_train(self, gaussians, state, config), self.sensitivity(gaussians, state.path, config),
+            lam=config.lam, depth_weight=config.depth_weight, scale=config.scale, chunk=config.chunk,
+        )  # fmt: skip
+
+    def coverage_term(self, gaussians, cameras, state, config) -> Float[Array, " c"]:
+        """The share of rays crossing unseen space near the path, per candidate."""
+        self._state(state, depths=True)
+        scored = max(1, min(round(cameras.width * config.scale), round(cameras.height * config.scale)))
+        return unseen.coverage_scores(
+            gaussians, cameras, state.path, state.cameras, state.depths, radius=self.coverage_radius, voxel=self.voxel,
+            rays=min(self.rays, scored), scale=config.scale, chunk=config.chunk,
+        )  # fmt: skip
+
+    def score(self, gaussians, cameras, state, key, mask, config):
+        c = cameras.batch_shape[0]
+        zero = jnp.zeros((c,), gaussians.dtype)
+        dv = self.variance_term(gaussians, cameras, state, config) if self.mix < 1 else zero
+        cov = self.coverage_term(gaussians, cameras, state, config) if self.mix > 0 else zero
+        unit = lambda x: x / jnp.where(jnp.max(x) > 0, jnp.max(x), 1.0)  # noqa: E731
+        return (1.0 - self.mix) * unit(dv) + self.mix * unit(cov)
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskEIGVariance(RiskEIG):
+    """The ``risk_eig`` variance term alone (the ablation; ``mix`` = 0)."""
+
+    name = "risk_eig_variance"
+    mix: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskEIGCoverage(RiskEIG):
+    """The ``risk_eig`` coverage term alone (the ablation; ``mix`` = 1)."""
+
+    name = "risk_eig_coverage"
+    mix: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskEIGStage1(RiskEIG):
+    """``risk_eig`` from the first view on: it runs its own stage 1."""
+
+    name = "risk_eig_s1"
+    stage1 = None
+
+
 _REGISTRY: dict[str, Policy] = {}
 
 
@@ -512,7 +651,10 @@ def get_policy(policy: str | Policy) -> Policy:
     return _REGISTRY[policy]
 
 
-for _policy in (FisherRF(), RaEMFisherRF(), UniformRadius(), ExpectedDistance(), RayEntropy(), RaEMRayEntropy(), Random(), Oracle()):
+for _policy in (
+    FisherRF(), RaEMFisherRF(), UniformRadius(), ExpectedDistance(), RayEntropy(), RaEMRayEntropy(), Random(), Oracle(),
+    RiskEIG(), RiskEIGVariance(), RiskEIGCoverage(), RiskEIGStage1(),
+):  # fmt: skip
     register_policy(_policy)
 del _policy
 
@@ -550,7 +692,8 @@ def select(
     - ``path``: the payload robot's waypoints (K, 3).
     - ``candidates``: the candidate views: a list of cameras or a stacked camera.
     - ``state``: H_train and the captured views, needed by the Fisher policies; when its
-      ``h_train`` is None it is accumulated from its ``cameras`` on ``gaussians``.
+      ``h_train`` is None it is accumulated from its ``cameras`` on ``gaussians``. The ``risk_eig``
+      policies also read its ``depths``; its ``path`` is set to ``path``.
     - ``key``: a PRNG key, needed by ``random``.
     - ``config``: the policies' parameters (:class:`PolicyConfig`).
 
@@ -564,6 +707,8 @@ def select(
     policy = get_policy(name)
     check_gaussians("select", gaussians)
     cams = fisher.as_stacked("select", candidates)
+    if state is not None:
+        state = state._replace(path=path)
 
     mask = policy_mask(policy, gaussians, path, config)
     fallback, seen = None, None

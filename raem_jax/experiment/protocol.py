@@ -261,7 +261,9 @@ class _Run:
             tried: dict[int, tuple] = {}  # the oracle's fits, by candidate index
             picks = tuple(cfg.policy.policy(p) for p in type(policy).uses)
             truth = GroundTruth(self.scene.path, lambda idx: self.try_candidates(cands, idx, step, tried, wall), picks)
-            sel = select(policy, g, self.scene.path, cands, TrainState(h_train, cams, truth), key, config=self.pc)
+            depths = np.stack([f.depth for f in self.mapper.frames])  # the coverage of the risk_eig policies reads them
+            state = TrainState(h_train, cams, truth, depths=depths)
+            sel = select(policy, g, self.scene.path, cands, state, key, config=self.pc)
             scores = np.asarray(sel.scores, np.float64)
         wall["score"] -= wall.get("oracle", 0.0)
 
