@@ -34,7 +34,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Real
+from jaxtyping import Array, ArrayLike, Bool, Float, Real
 
 from . import fisher
 from ._checks import Waypoints, check_gaussians, check_number, check_positive_int
@@ -111,9 +111,9 @@ def _checked(fn: str, radius, voxel, margin):
 
 
 def observed(
-    points: Real[Array, "m 3"],
+    points: Real[ArrayLike, "m 3"],
     cameras: Camera | Sequence[Camera],
-    depths: Float[Array, "v h w"],
+    depths: Real[ArrayLike, "v h w"],
     *,
     margin: float = MARGIN,
 ) -> Bool[Array, " m"]:
@@ -160,7 +160,7 @@ def _fill(centers, path, radius, w2c, intr, depths, near, far, margin, *, chunk:
 def unseen_grid(
     path: Waypoints,
     cameras: Camera | Sequence[Camera],
-    depths: Float[Array, "v h w"],
+    depths: Real[ArrayLike, "v h w"],
     *,
     radius: float = RADIUS,
     voxel: float = VOXEL,
@@ -217,7 +217,7 @@ def coverage_scores(
     candidates: Camera | Sequence[Camera],
     path: Waypoints,
     cameras: Camera | Sequence[Camera],
-    depths: Float[Array, "v h w"],
+    depths: Real[ArrayLike, "v h w"],
     *,
     radius: float = RADIUS,
     voxel: float = VOXEL,

@@ -274,3 +274,57 @@ def test_argument_errors():
         fisher.eig_scores(g, [cam], g, mask=jnp.ones(5, bool))
     with pytest.raises(ValueError, match="cameras"):
         fisher.accumulate(g, [])
+
+
+def test_variance_reduction_equals_an_explicit_parameter_sum():
+    """dV(x) = sum_j S_j (1 / P_j - 1 / (P_j + H(x)_j)) with every diagonal from dense Jacobians, summed in NumPy."""
+    g = _scene(n=20, seed=21, capacity=24)
+    width, height = 24, 20  # partial 16 x 16 tiles
+    train = [_camera(width, height, w2c=_shifted(0.5, 0.2).w2c)]
+    cands = [_camera(width, height, w2c=_shifted(dx, dy).w2c) for dx, dy in ((-0.6, 0.0), (0.3, -0.4))]
+    keys = ("means", "log_scales", "logit_opacities", "rgb")
+    brute = lambda cam: np.concatenate([np.asarray(_brute_diagonal(g, cam, 0.0)[k]).reshape(g.capacity, -1) for k in keys], 1)  # noqa: E731
+    h_train = sum(brute(c) for c in train)
+    rng = np.random.default_rng(3)
+    sens = rng.uniform(0.0, 1.0, (g.capacity, 8)) * (rng.uniform(size=(g.capacity, 1)) < 0.3)  # a few Gaussians only
+    sens[:, 4:] = 0.0
+    lam = 0.1
+    got = fisher.variance_reduction_scores(g, cands, fisher.unpack_parameters(jnp.asarray(h_train), g), fisher.unpack_parameters(jnp.asarray(sens), g), lam=lam, chunk=2)
+    active = np.asarray(g.active_bool)
+    want = []
+    for c in cands:
+        h = brute(c)
+        total = 0.0
+        for i in np.flatnonzero(active):
+            for j in range(8):
+                p = h_train[i, j] + lam
+                total += sens[i, j] * (1.0 / p - 1.0 / (p + h[i, j]))
+        want.append(total)
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    assert np.all(np.asarray(want) > 0)
+
+
+def test_culled_tiles_keep_the_kept_gaussians_exact():
+    from raem_jax.fisher._moments import view_diagonal
+
+    g = _scene(seed=22)
+    cam = fisher.canonical_camera(_camera(40, 24), g.dtype)
+    cap = pair_capacity(g, cam)
+    keep = np.zeros(g.capacity)
+    keep[[2, 9, 17]] = 1.0
+    full = np.asarray(view_diagonal(g, cam, 0.0, cap, False))
+    culled = np.asarray(view_diagonal(g, cam, 0.0, cap, False, jnp.asarray(keep)))
+    np.testing.assert_allclose(culled[keep > 0], full[keep > 0], rtol=1e-12)
+    assert not np.allclose(culled, full)  # other Gaussians lost the tiles they share with none of the kept
+
+
+@pytest.mark.own_checks
+def test_variance_reduction_errors():
+    g = _scene(seed=7)
+    cam = _camera()
+    with pytest.raises(ValueError, match="sensitivity must be a Gaussians"):
+        fisher.variance_reduction_scores(g, [cam], g, g.means)
+    with pytest.raises(ValueError, match="non-negative"):
+        fisher.variance_reduction_scores(g, [cam], g, jax.tree.map(lambda x: -jnp.ones_like(x), g))
+    with pytest.raises(ValueError, match="lam"):
+        fisher.variance_reduction_scores(g, [cam], g, g, lam=-1.0)
