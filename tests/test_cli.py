@@ -119,6 +119,20 @@ def test_run_writes_a_run_directory_and_resumes(tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text())["seed"] == 2
 
 
+def test_run_with_the_risk_targeted_policy_from_the_first_view(tmp_path, capsys):
+    """``risk_eig_s1`` chooses in stage 1 (its own stage-1 policy): the step's choice is the argmax of its
+    recorded scores, each term normalized to at most 1, and its table's parameters reach the run."""
+    out = tmp_path / "run"
+    sets = ["--set", 'policy.name="risk_eig_s1"', "--set", "policy.risk_eig_s1.rays=8", "--set", "policy.risk_eig_s1.mix=0.25"]
+    assert cli.main(["run", str(QUICK), "--out", str(out), *TINY, *sets]) == 0
+    assert "step 1/2: stage 1: score 4 candidates (risk_eig_s1)" in capsys.readouterr().err
+    step = [json.loads(line) for line in (out / "steps.jsonl").read_text().splitlines()][1]
+    scores = step["scores"]
+    assert step["policy"] == "risk_eig_s1" and step["choice"] == int(np.argmax(scores))
+    assert 0 < max(scores) <= 1.0 + 1e-6 and len(set(scores)) > 1
+    assert "[policy.risk_eig_s1]" in (out / "config.toml").read_text() and "mix = 0.25" in (out / "config.toml").read_text()
+
+
 def test_progress_bar_on_a_terminal():
     class Tty(io.StringIO):
         def isatty(self):

@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import norm
 
 from helpers import dense_entropy
-from raem_jax import Gaussians, fisher, policies
+from raem_jax import Gaussians, fisher, policies, risk, unseen
 from raem_jax.policies import ExpectedDistance, Oracle, PolicyConfig, RaEMFisherRF, RaEMRayEntropy, Selection, TrainState, UniformRadius
 from test_fisher import _scene, _shifted
 
@@ -19,7 +19,8 @@ def setup():
     g = _scene(seed=11)
     train = [_shifted(0.0), _shifted(0.4, 0.2)]
     cands = [_shifted(-0.6), _shifted(0.2, -0.3), _shifted(0.7, 0.4)]
-    state = policies.train_state(g, train, chunk=2)
+    depths = np.random.default_rng(0).uniform(1.8, 3.5, (2, 32, 32))  # the captured views' depth (the risk_eig coverage)
+    state = policies.train_state(g, train, depths=depths, chunk=2)
     means = np.asarray(g.means)
     # a path passing right next to a few Gaussians (safety-critical waypoints) and far from the rest
     path = np.stack([means[3] + [0.05, 0.0, 0.0], means[7] + [0.0, 0.04, 0.0], [0.0, 0.0, 0.5]])
@@ -193,3 +194,38 @@ def test_oracle_keeps_the_lowest_true_w2_of_its_subset(setup):
         policies.select("oracle", g, path, cands, state, jax.random.PRNGKey(0), config=CONFIG)
     with pytest.raises(ValueError, match="Oracle: subset"):
         Oracle(subset=0)
+
+
+def test_risk_eig_scores_are_its_normalized_terms(setup):
+    g, cands, state, path = setup
+    cfg = PolicyConfig(chunk=2)
+    pol = policies.RiskEIG(tau=0.05, mix=0.3, coverage_radius=0.8, voxel=0.1, rays=8)
+    # the variance term from the module functions: w_k = exp(-beta2 alpha_k) on the soft-minimum risk
+    alpha = risk.soft_path_risk(path, g, tau=0.05)
+    sens = risk.risk_sensitivity(path, g, np.exp(-np.asarray(alpha)), tau=0.05)
+    dv = np.asarray(fisher.variance_reduction_scores(g, cands, state.h_train, sens, chunk=2))
+    cov = np.asarray(unseen.coverage_scores(g, cands, path, state.cameras, state.depths, radius=0.8, voxel=0.1, rays=8, chunk=2))
+    assert dv.min() > 0 and cov.max() > 0
+    sel = policies.select(pol, g, path, cands, state, None, config=cfg)
+    want = 0.7 * dv / dv.max() + 0.3 * cov / cov.max()
+    np.testing.assert_allclose(sel.scores, want, rtol=1e-6)
+    assert sel.index == int(np.argmax(want)) and sel.fallback is None and sel.mask_size == 30
+    # the two ablations are the terms alone; the stage-1 variant runs its own stage 1
+    for cls, term in ((policies.RiskEIGVariance, dv), (policies.RiskEIGCoverage, cov)):
+        one = policies.select(cls(tau=0.05, coverage_radius=0.8, rays=8), g, path, cands, state, None, config=cfg)
+        np.testing.assert_allclose(one.scores, term / term.max(), rtol=1e-6)
+    assert policies.get_policy("risk_eig").stage1_name == "fisherrf"
+    assert policies.get_policy("risk_eig_s1").stage1_name == "risk_eig_s1"
+    assert policies.get_policy("risk_eig_variance").mix == 0.0 and policies.get_policy("risk_eig_coverage").mix == 1.0
+    assert pol.column == "risk_eig tau=0.05,mix=0.3,coverage_radius=0.8,rays=8" and policies.get_policy("risk_eig").column == "risk_eig"
+
+
+def test_risk_eig_errors(setup):
+    g, cands, state, path = setup
+    for kw, key in (({"tau": 0.0}, "tau"), ({"mix": 1.5}, "mix"), ({"coverage_radius": -1.0}, "coverage_radius"), ({"rays": 0}, "rays"), ({"voxel": 0.0}, "voxel")):
+        with pytest.raises(ValueError, match=f"RiskEIG: {key} must"):
+            policies.RiskEIG(**kw)
+    with pytest.raises(ValueError, match="depth images"):
+        policies.select("risk_eig", g, path, cands, state._replace(depths=None), None, config=CONFIG)
+    with pytest.raises(ValueError, match="TrainState"):
+        policies.select("risk_eig", g, path, cands, None, None, config=CONFIG)
