@@ -2,12 +2,16 @@
 
     .venv/bin/python benchmarks/bench_fisher.py [--n 50000] [--candidates 250] [--chunks 1,2,4,8]
         [--scales 0.5,0.25] [--repeats 3] [--score-repeats 2] [--surface-n 400000] [--surface-candidates 250]
+        [--risk-eig | --no-risk-eig]
 
 Reports one view's diagonal as a ratio to one forward render in the same run, the time to score
 the candidates after compilation for each chunk size, peak RSS, and the Spearman rank correlation
 of lower-resolution scores with full-resolution ones; then, for the realistic surface map of the
 renderer benchmark (``--surface-n 0`` skips it), the diagonal's ratio and the time to score
-candidate poses sampled inside the room (SPEC 9's sampler).
+candidate poses sampled inside the room (the experiment's sampler). With ``--risk-eig`` (the
+default) it also times this project's ``risk_eig`` policy on the same candidates, alternated with
+FisherRF's score in the same process: each term alone and both together, as ratios to FisherRF
+(the target is 1.5x), for a 20-waypoint path through the volume and the identity view captured.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from common import surface_map, synthetic_volume  # the renderer benchmark's scenes (benchmarks/ is on sys.path)
-from raem_jax import fisher
+from raem_jax import fisher, policies
 from raem_jax.camera import Camera, look_at, stack_cameras
 from raem_jax.candidates import sample_candidate_cameras
 from raem_jax.rendering import pair_capacity, render
@@ -64,6 +68,7 @@ def main():
     ap.add_argument("--score-repeats", type=int, default=2, help="timed runs of each 250-candidate scoring (best kept)")
     ap.add_argument("--surface-n", type=int, default=400_000, help="Gaussians of the surface map (0: skip it)")
     ap.add_argument("--surface-candidates", type=int, default=250)
+    ap.add_argument("--risk-eig", action=argparse.BooleanOptionalAction, default=True, help="time risk_eig against FisherRF")
     args = ap.parse_args()
 
     g = synthetic_volume(args.n)
@@ -84,6 +89,8 @@ def main():
         first, best = best_time(score, args.score_repeats)
         full = np.asarray(score())
         print(f"score {args.candidates} candidates, chunk {chunk}: {best:7.2f} s   (first call incl. compile {first:.1f} s)")
+    if args.risk_eig:
+        risk_eig_ratio(g, cam, cands, h_train, cap_all, int(args.chunks.split(",")[-1]), args.score_repeats)
     for scale in [float(s) for s in args.scales.split(",") if s]:
         small = cands.scaled(scale)
         cap_s = pair_capacity(g, small)
@@ -111,6 +118,35 @@ def diagonal_ratio(g, cam, repeats: int) -> None:
         r_best, f_best = min(r_best, best_time(fwd, 1)[1]), min(f_best, best_time(diag, 1)[1])
     print(f"forward render      : {r_best * 1e3:8.1f} ms   (first call {r_first:.1f} s)")
     print(f"view Fisher diagonal: {f_best * 1e3:8.1f} ms   (first call {f_first:.1f} s)   ratio {f_best / r_best:.2f}x")
+
+
+def risk_eig_ratio(g, cam, cands, h_train, cap, chunk: int, repeats: int) -> None:
+    """risk_eig's scoring time on the candidates against FisherRF's, timed alternately (best of each)."""
+    path = np.linspace([-1.0, -0.5, 3.0], [1.0, 0.5, 4.0], 20)
+    out = render(g, cam, pair_capacity=pair_capacity(g, cam))
+    depth = np.where(out.silhouette >= 0.5, out.depth / np.maximum(out.silhouette, 1e-6), 0.0)[None]  # the captured view
+    state = policies.TrainState(h_train, stack_cameras([cam]), depths=np.asarray(depth), path=path)
+    config = policies.PolicyConfig(chunk=chunk)
+    fisherrf = lambda: fisher.eig_scores(g, cands, h_train, chunk=chunk, pair_capacity=cap)  # noqa: E731
+    pol = policies.RiskEIG()
+    timed = {
+        "risk_eig variance term": lambda: pol.variance_term(g, cands, state, config),
+        "risk_eig coverage term": lambda: pol.coverage_term(g, cands, state, config),
+        "risk_eig (both terms)": lambda: pol.score(g, cands, state, None, None, config),
+    }
+    best = {"fisherrf": best_time(fisherrf, 0)[0]}
+    first = {k: best_time(f, 0)[0] for k, f in timed.items()}
+    best.update({k: math.inf for k in timed})
+    for _ in range(max(1, repeats)):
+        best["fisherrf"] = min(best["fisherrf"], best_time(fisherrf, 1)[1])
+        for k, f in timed.items():
+            best[k] = min(best[k], best_time(f, 1)[1])
+    sens = pol.sensitivity(g, path, config)
+    kept = int(np.sum(np.any(np.asarray(fisher.pack_parameters(sens)) > 0, -1)))
+    print(f"risk_eig on the same {cands.batch_shape[0]} candidates, chunk {chunk} ({kept} Gaussians with a sensitivity > 0):")
+    print(f"  fisherrf (eig_scores)        : {best['fisherrf']:7.2f} s")
+    for k in timed:
+        print(f"  {k:29s}: {best[k]:7.2f} s   ratio {best[k] / best['fisherrf']:.2f}x   (first call incl. compile {first[k]:.1f} s)")
 
 
 def surface(args) -> None:

@@ -4,7 +4,7 @@ Modules, in the one-way order in which they import each other (each only imports
 it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
 types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``_toml`` (the strict TOML
 config loader), ``scenes``, ``ply``, ``rendering``, ``metrics``, ``groundtruth``, ``candidates``,
-``frames``, ``fisher``, ``mapping``, ``policies``, ``experiment``, ``report``, ``sweep``, ``cli``. Data
+``frames``, ``fisher``, ``unseen``, ``mapping``, ``policies``, ``experiment``, ``report``, ``sweep``, ``cli``. Data
 flows scenes -> ground truth -> mapping -> risk / Fisher -> policies -> experiment.
 
 The stage modules are importable as ``raem_jax.<module>``, each with its public names in its
@@ -12,7 +12,24 @@ The stage modules are importable as ``raem_jax.<module>``, each with its public 
 private. ``raem_jax.render`` is the renderer's function, ``raem_jax.rendering`` its package.
 """
 
-from . import camera, candidates, fisher, frames, gaussians, groundtruth, mapping, metrics, ply, policies, rendering, report, risk, scenes, sweep
+from . import (
+    camera,
+    candidates,
+    fisher,
+    frames,
+    gaussians,
+    groundtruth,
+    mapping,
+    metrics,
+    ply,
+    policies,
+    rendering,
+    report,
+    risk,
+    scenes,
+    sweep,
+    unseen,
+)
 from ._checks import MissingFileError, checked_jit
 from ._toml import ConfigError, dump_config, load_config, read_toml
 from .camera import OPENGL_FROM_OPENCV, Camera, look_at, stack_cameras, unstack_cameras
@@ -48,6 +65,7 @@ __all__ = [
     "risk",
     "scenes",
     "sweep",
+    "unseen",
     # cameras and scenes
     "Camera",
     "OPENGL_FROM_OPENCV",
