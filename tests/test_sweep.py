@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from raem_jax import cli
-from raem_jax.experiment import dump_experiment_config, load_experiment_config, run_experiment, stage1_key
+from raem_jax.experiment import dump_experiment_config, load_experiment_config, run_experiment, stage1_key, stage1_policy
 from raem_jax.sweep import SweepError, load_sweep, run_sweep
 
 pytestmark = pytest.mark.user_precision  # as a user's process runs it (conftest)
@@ -141,6 +141,15 @@ def test_shipped_sweeps_expand():
     assert columns == {("uniform_radius", x, None) for x in (3.0, 2.0, 1.0, 0.5, 0.1)} | {
         ("raem_fisherrf", None, b) for b in (0.2, 0.5, 1.0, 2.0, 3.0)} | {("expected_distance", None, None)}
     assert len(t2.runs) == 11 * 3 * 3 and len({stage1_key(r.config) for r in t2.runs}) == 9
+    # risk_eig.toml extends stage2_new.toml: the same runs (names and configs), and new ones that share their stage 1
+    old, new = (load_sweep(ROOT / "experiments" / "sweeps" / f) for f in ("stage2_new.toml", "risk_eig.toml"))
+    ran = {r.name: dump_experiment_config(r.config) for r in old.runs}
+    assert all(dump_experiment_config(r.config) == ran[r.name] for r in new.runs if r.name in ran) and set(ran) < {r.name for r in new.runs}
+    added = [r for r in new.runs if r.name not in ran]
+    assert {r.config.policy.name for r in added} == {"risk_eig", "risk_eig_variance", "risk_eig_coverage"} and len(added) == 30
+    assert {stage1_key(r.config) for r in added} == {stage1_key(r.config) for r in old.runs}
+    s1 = load_sweep(ROOT / "experiments" / "sweeps" / "risk_eig_s1.toml")
+    assert len(s1.runs) == 10 and {stage1_policy(r.config) for r in s1.runs} == {"risk_eig_s1"}
 
 
 @pytest.mark.parametrize(
