@@ -4,7 +4,7 @@ Modules, in the one-way order in which they import each other (each only imports
 it; the README gives the same list): ``_checks`` and ``_backend`` (internal: shared checks and error
 types, backend-specific fast paths), ``camera``, ``gaussians``, ``risk``, ``_toml`` (the strict TOML
 config loader), ``scenes``, ``ply``, ``rendering``, ``metrics``, ``groundtruth``, ``candidates``,
-``frames``, ``fisher``, ``mapping``, ``policies``, ``experiment``, ``report``, ``viewer``, ``sweep``, ``cli``. Data
+``frames``, ``fisher``, ``unseen``, ``mapping``, ``policies``, ``experiment``, ``report``, ``viewer``, ``sweep``, ``cli``. Data
 flows scenes -> ground truth -> mapping -> risk / Fisher -> policies -> experiment -> report / viewer.
 
 The stage modules are importable as ``raem_jax.<module>``, each with its public names in its
@@ -28,6 +28,7 @@ from . import (
     risk,
     scenes,
     sweep,
+    unseen,
     viewer,
 )
 from ._checks import MissingFileError, checked_jit
@@ -65,6 +66,7 @@ __all__ = [
     "risk",
     "scenes",
     "sweep",
+    "unseen",
     "viewer",
     # cameras and scenes
     "Camera",
