@@ -203,6 +203,16 @@ def accumulate(
     return unpack_parameters(functools.reduce(jnp.add, parts), gaussians)
 
 
+def _scoring_views(fn: str, gaussians: Gaussians, cameras, scale, depth_weight, pair_capacity):
+    """The candidates as one stacked camera at ``scale`` in the map's dtype, the checked depth weight
+    and the pair capacity: what every candidate score starts from."""
+    cams = as_stacked(fn, cameras)
+    if scale != 1.0:
+        cams = cams.scaled(scale)
+    cams = canonical_camera(cams, gaussians.dtype)
+    return cams, _check_depth_weight(fn, depth_weight), resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+
+
 def eig_scores(
     gaussians: Gaussians,
     cameras: Camera | Sequence[Camera],
@@ -238,12 +248,7 @@ def eig_scores(
     fn = "eig_scores"
     check_gaussians(fn, gaussians)
     _check_lam(fn, lam)
-    cams = as_stacked(fn, cameras)
-    if scale != 1.0:
-        cams = cams.scaled(scale)
-    cams = canonical_camera(cams, gaussians.dtype)
-    dw = _check_depth_weight(fn, depth_weight)
-    cap = resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+    cams, dw, cap = _scoring_views(fn, gaussians, cameras, scale, depth_weight, pair_capacity)
     inv = _inverse_weights(gaussians, h_train, lam, mask)
     parts = map_chunks(lambda c, _: _chunk_score_totals(gaussians, c, inv, dw, cap, dw > 0), cams, chunk, fn_name=fn)
     return jnp.concatenate(parts)[: cams.batch_shape[0]]
@@ -330,12 +335,7 @@ def variance_reduction_scores(
     if not is_traced(sens) and not bool(jnp.all(jnp.isfinite(sens) & (sens >= 0))):
         raise ValueError(f"{fn}: sensitivity must be non-negative and finite")
     sens = sens * gaussians.mask[:, None]
-    cams = as_stacked(fn, cameras)
-    if scale != 1.0:
-        cams = cams.scaled(scale)
-    cams = canonical_camera(cams, gaussians.dtype)
-    dw = _check_depth_weight(fn, depth_weight)
-    cap = resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+    cams, dw, cap = _scoring_views(fn, gaussians, cameras, scale, depth_weight, pair_capacity)
     prior = pack_parameters(h_train).astype(gaussians.dtype) + lam
     parts = map_chunks(lambda c, _: _chunk_variance_reductions(gaussians, c, prior, sens, dw, cap, dw > 0), cams, chunk, fn_name=fn)
     return jnp.concatenate(parts)[: cams.batch_shape[0]]
