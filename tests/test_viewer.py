@@ -244,6 +244,14 @@ def _near(image, colors, tol: float = 40.0):
     return (np.linalg.norm(px - np.asarray(colors, np.float64)[None], axis=-1) <= tol).sum(0)
 
 
+def _scene_region(image):
+    """The screenshot without viser's control panel (the right 30 %) and its axes widget (bottom left)."""
+    h, w = image.shape[:2]
+    scene = image[:, : int(w * 0.7)].copy()
+    scene[int(h * 0.85) :, : int(w * 0.1)] = 255
+    return scene
+
+
 def _start_viewer(runs, port):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "raem_jax.cli", "view", *map(str, runs), "--port", str(port)],
@@ -281,8 +289,8 @@ def test_the_viewer_shows_the_scene_in_chromium(run_pair, tmp_path):
             page.goto(f"http://localhost:{port}")
             page.add_style(HIDE_TOASTS)
 
-            def shows_scene(image):
-                found = _near(image, path_colors)
+            def shows_scene(image):  # on the scene itself: the panel's buttons and the axes widget have near colors
+                found = _near(_scene_region(image), path_colors)
                 return image.std() > 10 and (found >= 20).sum() >= min(3, len(path_colors))
 
             image = page.wait_for(shows_scene, timeout=RENDER_TIMEOUT, what="the scene with the path's risk colors",
@@ -296,5 +304,4 @@ def test_the_viewer_shows_the_scene_in_chromium(run_pair, tmp_path):
     assert proc.returncode == 0
     # not uniform, and the path's colors are there, most of them on the scene (left of the panel)
     assert image.std() > 10 and len(np.unique(image.reshape(-1, 3), axis=0)) > 500
-    scene = image[:, : int(image.shape[1] * 0.7)]
-    assert (_near(scene, path_colors) >= 20).sum() >= min(3, len(path_colors))
+    assert (_near(_scene_region(image), path_colors) >= 20).sum() >= min(3, len(path_colors))
