@@ -76,6 +76,7 @@ __all__ = [
     "UNSEEN_MASK",
     "get_policy",
     "policy_mask",
+    "policy_mask_radii",
     "policy_names",
     "ray_entropy_image",
     "ray_entropy_scores",
@@ -660,8 +661,11 @@ del _policy
 
 
 # ---------------------------------------------------------------------------------- masks
-def policy_mask(name: str | Policy, gaussians: Gaussians, path: Waypoints, config: PolicyConfig = PolicyConfig()) -> Bool[Array, " n"] | None:
-    """The Gaussian mask M(p) of a masked policy (docs/method.md#raem-mask); None for an unmasked one."""
+def policy_mask_radii(
+    name: str | Policy, gaussians: Gaussians, path: Waypoints, config: PolicyConfig = PolicyConfig()
+) -> tuple[Float[Array, " k"], Bool[Array, " n"]] | None:
+    """The radius of M(p) at each waypoint (m) and the Gaussian mask M(p) of a masked policy
+    (docs/method.md#raem-mask); None for an unmasked one."""
     policy = get_policy(name)
     if not policy.masked:
         return None
@@ -669,7 +673,14 @@ def policy_mask(name: str | Policy, gaussians: Gaussians, path: Waypoints, confi
         gaussians, config.floor_height, margin=config.floor_margin, min_opacity=config.min_opacity
     )
     radii = policy.radii(gaussians, path, obstacles, config)
-    return risk.environment_mask(path, gaussians.means, radii, obstacle_mask=obstacles)
+    mask = risk.environment_mask(path, gaussians.means, radii, obstacle_mask=obstacles)
+    return jnp.broadcast_to(jnp.asarray(radii), (np.shape(path)[0],)), mask
+
+
+def policy_mask(name: str | Policy, gaussians: Gaussians, path: Waypoints, config: PolicyConfig = PolicyConfig()) -> Bool[Array, " n"] | None:
+    """The Gaussian mask M(p) of a masked policy (docs/method.md#raem-mask); None for an unmasked one."""
+    parts = policy_mask_radii(name, gaussians, path, config)
+    return None if parts is None else parts[1]
 
 
 # ---------------------------------------------------------------------------------- selection

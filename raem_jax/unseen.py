@@ -41,7 +41,7 @@ from ._checks import Waypoints, check_gaussians, check_number, check_positive_in
 from ._unseen import grid_lookup, march, near_path, observed_points, surface_depth
 from .camera import Camera
 from .gaussians import Gaussians
-from .rendering import render, resolve_pair_capacity
+from .rendering import render
 
 __all__ = ["MARGIN", "RADIUS", "RAYS", "VOXEL", "UnseenGrid", "coverage_scores", "observed", "unseen_grid"]
 
@@ -186,11 +186,16 @@ def unseen_grid(
     radius, voxel, margin = _checked(fn, radius, voxel, margin)
     dtype = jnp.zeros(()).dtype if dtype is None else dtype
     p = _path(fn, path, dtype)
+    return _grid(fn, p, _views(fn, cameras, depths, dtype), radius, voxel, margin, dtype)
+
+
+def _grid(fn: str, p: np.ndarray, views, radius: float, voxel: float, margin: float, dtype) -> UnseenGrid:
+    """:func:`unseen_grid` of checked arguments; ``views`` as :func:`_views` returns them."""
+    cams, w2c, intr, d = views
     lo = p.min(0) - radius
     dims = tuple(int(math.ceil((hi - l) / voxel - 1e-9)) for l, hi in zip(lo, p.max(0) + radius))
     if math.prod(dims) > 1 << 26:
         raise ValueError(f"{fn}: {dims} voxels of {voxel} m; use a larger voxel")
-    cams, w2c, intr, d = _views(fn, cameras, depths, dtype)
     empty = UnseenGrid(jnp.asarray(lo, dtype), voxel, jnp.zeros(dims, bool), jnp.zeros(dims, bool))
     centers = empty.centers.reshape(-1, 3)
     close, unseen = _fill(centers, jnp.asarray(p, dtype), radius, w2c, intr, d, cams.near, cams.far, margin, chunk=min(_POINT_CHUNK, centers.shape[0]))
@@ -257,20 +262,18 @@ def coverage_scores(
     check_positive_int(fn, "rays", rays)
     check_number(fn, "scale", scale, lo=0.0, lo_open=True)
     dtype = gaussians.dtype
-    grid = unseen_grid(path, cameras, depths, radius=radius, voxel=voxel, margin=margin, dtype=dtype)
-    _, w2c, intr, d = _views(fn, cameras, depths, dtype)
-    caps = fisher.as_stacked(fn, cameras)
-    cams = fisher.as_stacked(fn, candidates)
-    if scale != 1.0:
-        cams = cams.scaled(scale)
-    cams = fisher.canonical_camera(cams, dtype)
+    radius, voxel, margin = _checked(fn, radius, voxel, margin)
+    p = _path(fn, path, dtype)
+    captured = _views(fn, cameras, depths, dtype)
+    grid = _grid(fn, p, captured, radius, voxel, margin, dtype)
+    caps, w2c, intr, d = captured
+    cams, cap = fisher.scoring_cameras(fn, gaussians, candidates, scale, pair_capacity)
     if rays > min(cams.width, cams.height):
         raise ValueError(f"{fn}: rays ({rays}) must not exceed the scored image's side ({cams.width} x {cams.height})")
-    cap = resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
     step = grid.voxel / 2
     n_samples = int(math.ceil(float(jnp.linalg.norm(grid.hi - grid.lo)) / step))
     views = (w2c, intr, d, caps.near, caps.far)
-    p = jnp.asarray(_path(fn, path, dtype), dtype)
+    p = jnp.asarray(p, dtype)
     parts = fisher.map_chunks(
         lambda c, _: _chunk_coverage(
             gaussians, c, grid.lo, grid.hi, step, grid.unseen, grid.voxel, p, radius, views, margin,

@@ -1,7 +1,8 @@
 """The repository documents itself: no file points outside it, and every docs/ link resolves.
 
-A clone has no folder beside the repository, so no tracked file may name one (``../shared``) or
-cite a document that lives there by its section numbers; the method's home is ``docs/method.md``.
+A clone has no folder beside the repository, so no tracked file may name a path into one or cite
+a document that lives there by its section numbers (``OUTSIDE`` below); the method's home is
+``docs/method.md``.
 Every ``docs/<page>.md`` and ``docs/<page>.md#<anchor>`` that a tracked file names must exist, the
 anchor as GitHub derives it from a heading of that page.
 """
@@ -15,8 +16,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 THIS = Path(__file__).resolve().relative_to(ROOT).as_posix()
 
-#: What a file that stands on its own never says: a path outside the repository, or a citation of
-#: the outside document (its name in capitals, as in "SPEC 9", or "the spec" / "spec section").
+#: What a file that stands on its own never says: a path to the folder beside the repository, or a
+#: citation of the outside document (its name in capitals followed by a section number, or its
+#: lower-case name with "the" or "section").
 OUTSIDE = [
     re.compile(r"\.\./shared"),
     re.compile(r"\bSPEC\b"),

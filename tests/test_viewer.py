@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from matplotlib import colormaps
@@ -19,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from browser import Chromium, find_chromium
 from raem_jax import cli, load_ply
 from raem_jax.experiment import snapshots
+from raem_jax.gaussians import quat_to_rotmat
 from raem_jax.viewer import (
     RISK_RANGE,
     Frusta,
@@ -73,6 +75,9 @@ def test_wxyz_from_matrix_against_scipy(seed):
     same = np.minimum(np.abs(q - ref).max(1), np.abs(q + ref).max(1))  # q and -q are one rotation (w = 0 ones)
     assert same.max() < 1e-9
     np.testing.assert_allclose(Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix(), mats, atol=1e-9)
+    # the map's own quaternion convention (w first) gives the matrices back
+    np.testing.assert_allclose(np.asarray(quat_to_rotmat(jnp.asarray(q))), mats, atol=1e-6)
+    assert np.all(q[:, 0] >= 0) and np.allclose(np.linalg.norm(q, axis=1), 1.0)
 
 
 def test_frusta_of_w2c_put_the_camera_at_its_center_looking_along_its_z():

@@ -46,7 +46,7 @@ from ..frames import Frame, camera_to_dict, write_frame
 from ..gaussians import Gaussians
 from ..mapping import Mapper
 from ..ply import save_ply
-from ..policies import BETA1, BETA2, RaEMFisherRF, policy_mask
+from ..policies import BETA1, BETA2, RaEMFisherRF, policy_mask, policy_mask_radii
 from . import plots, rundir, snapshots
 from .config import ExperimentConfig, ProtocolConfig, dump_experiment_config, load_run_config, stage1_policy, upgrade_record
 from .evaluation import Evaluator
@@ -326,13 +326,9 @@ class _Run:
         return record, h_next
 
     def mask_of(self, policy, g: Gaussians):
-        """``(policy, radii (K,), centers (M, 3))`` of the mask M(p) of a masked ``policy`` on ``g`` (as :func:`policies.policy_mask`)."""
-        from ..risk import environment_mask
-
-        obst = self.evaluate.obstacles(g)
-        radii = np.broadcast_to(np.asarray(policy.radii(g, self.scene.path, obst, self.pc), np.float64), (len(self.scene.path),))
-        mask = np.asarray(environment_mask(self.scene.path, g.means, radii, obstacle_mask=obst))
-        return policy, radii, np.asarray(g.means, np.float64)[mask]
+        """``(policy, radii (K,), centers (M, 3))`` of the mask M(p) of a masked ``policy`` on ``g`` (:func:`policies.policy_mask_radii`)."""
+        radii, mask = policy_mask_radii(policy, g, self.scene.path, self.pc)
+        return policy, np.asarray(radii, np.float64), np.asarray(g.means, np.float64)[np.asarray(mask)]
 
     # ------------------------------------------------------------------ stage-1 reuse
     def reuse_stage1(self, source: Path) -> list[StepRecord]:

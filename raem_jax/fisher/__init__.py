@@ -51,7 +51,7 @@ from ..rendering import render_features, resolve_pair_capacity
 from ._moments import N_PARAMS, pack_parameters, unpack_parameters, view_diagonal, view_score_shares
 from ._scores import view_score_total
 from ._variance import view_variance_reduction
-from ._views import CONCURRENT_CHUNKS, DEFAULT_CHUNK, as_stacked, canonical_camera, kept_gaussians, map_chunks, strips
+from ._views import CONCURRENT_CHUNKS, DEFAULT_CHUNK, as_stacked, canonical_camera, kept_gaussians, map_chunks, scoring_cameras, strips
 
 #: FisherRF's EIG prior lambda, relative to ``J^T J`` (the module docstring): the paper's default.
 LAM = 0.1
@@ -204,13 +204,10 @@ def accumulate(
 
 
 def _scoring_views(fn: str, gaussians: Gaussians, cameras, scale, depth_weight, pair_capacity):
-    """The candidates as one stacked camera at ``scale`` in the map's dtype, the checked depth weight
-    and the pair capacity: what every candidate score starts from."""
-    cams = as_stacked(fn, cameras)
-    if scale != 1.0:
-        cams = cams.scaled(scale)
-    cams = canonical_camera(cams, gaussians.dtype)
-    return cams, _check_depth_weight(fn, depth_weight), resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
+    """The candidates (:func:`._views.scoring_cameras`), the checked depth weight and the pair capacity."""
+    dw = _check_depth_weight(fn, depth_weight)
+    cams, cap = scoring_cameras(fn, gaussians, cameras, scale, pair_capacity)
+    return cams, dw, cap
 
 
 def eig_scores(

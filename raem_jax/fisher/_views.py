@@ -21,9 +21,10 @@ from .._backend import run_chunks
 from .._checks import check_positive_int, is_traced
 from ..camera import Camera, stack_cameras
 from ..gaussians import Gaussians
+from ..rendering import resolve_pair_capacity
 from ..rendering._binning import TILE
 
-__all__ = ["CONCURRENT_CHUNKS", "DEFAULT_CHUNK", "as_stacked", "canonical_camera", "kept_gaussians", "map_chunks", "strips"]
+__all__ = ["CONCURRENT_CHUNKS", "DEFAULT_CHUNK", "as_stacked", "canonical_camera", "kept_gaussians", "map_chunks", "scoring_cameras", "strips"]
 
 #: Default number of views per compiled chunk.
 DEFAULT_CHUNK = 4
@@ -50,6 +51,16 @@ def as_stacked(fn: str, cameras: Camera | Sequence[Camera], dtype=None) -> Camer
             raise ValueError(f"{fn}: cameras must be a non-empty list of Camera or a stacked Camera")
         cams = stack_cameras(cameras)
     return cams if dtype is None else canonical_camera(cams, dtype)
+
+
+def scoring_cameras(fn: str, gaussians: Gaussians, cameras: Camera | Sequence[Camera], scale: float, pair_capacity: int | None):
+    """The candidates of a score as one stacked camera at ``scale`` of their resolution, in the map's
+    dtype, and the static size of their tile lists (:func:`raem_jax.rendering.resolve_pair_capacity`)."""
+    cams = as_stacked(fn, cameras)
+    if scale != 1.0:
+        cams = cams.scaled(scale)
+    cams = canonical_camera(cams, gaussians.dtype)
+    return cams, resolve_pair_capacity(fn, gaussians, cams, pair_capacity)
 
 
 def map_chunks(fn: Callable, cameras: Camera, chunk: int, *args, workers: int | None = None, fn_name: str = "map_chunks") -> list:

@@ -54,7 +54,19 @@ from jax import lax
 from jax.scipy.special import ndtri
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
-from .._checks import Means, NestedList, Numbers, ObstacleMask, Spread, Waypoints, check_positive_int, pow2_ceil, pow2_floor
+from .._checks import (
+    Means,
+    NestedList,
+    Numbers,
+    ObstacleMask,
+    Spread,
+    Waypoints,
+    check_gaussians,
+    check_number,
+    check_positive_int,
+    pow2_ceil,
+    pow2_floor,
+)
 from ..gaussians import Gaussians
 from ._search import _PAIR_BUDGET, path_risk_jit, plan, row_chunks, spatial_order
 from ._soft import soft_pairs, soft_reduce, waypoint_chunk
@@ -380,8 +392,6 @@ def _environment_mask_jit(p, m, r, valid, *, n_chunk):
 
 def _soft_args(fn: str, waypoints, gaussians, eps, tau, obstacle_mask):
     """Checked ``(p, means, sigma, valid, kappa, tau)`` of the soft-minimum functions, in the map's dtype."""
-    from .._checks import check_gaussians, check_number
-
     check_gaussians(fn, gaussians)
     dt = gaussians.dtype
     p = check_points(fn, "waypoints", waypoints)

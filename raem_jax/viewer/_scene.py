@@ -64,27 +64,11 @@ def colormap(values: Float[np.ndarray, " n"], lo: float, hi: float, name: str) -
 
 
 def wxyz_from_matrix(r: Float[np.ndarray, "n 3 3"]) -> Float[np.ndarray, "n 4"]:
-    """Unit quaternions (w, x, y, z), w >= 0, of rotation matrices (Shepperd's method: the largest of
-    ``1 + trace``, ``1 + 2 R_ii - trace`` picks the stable formula)."""
-    r = np.asarray(r, np.float64).reshape(-1, 3, 3)
-    tr = np.trace(r, axis1=1, axis2=2)
-    cand = np.stack([1 + tr, 1 + 2 * r[:, 0, 0] - tr, 1 + 2 * r[:, 1, 1] - tr, 1 + 2 * r[:, 2, 2] - tr], 1)
-    k = np.argmax(cand, 1)
-    s = np.sqrt(np.maximum(cand[np.arange(len(r)), k], 1e-300))  # 2 |q_k|
-    a = (r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1])  # 4 w x, 4 w y, 4 w z
-    b = (r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1])  # 4 x y, 4 x z, 4 y z
-    rows = {
-        0: (s * s, a[0], a[1], a[2]),
-        1: (a[0], s * s, b[0], b[1]),
-        2: (a[1], b[0], s * s, b[2]),
-        3: (a[2], b[1], b[2], s * s),
-    }
-    q = np.zeros((len(r), 4))
-    for i, comps in rows.items():  # four formulas, each on the rows whose largest term it divides by
-        sel = k == i
-        q[sel] = np.stack([c[sel] for c in comps], 1) / (2 * s[sel, None])
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    """Unit quaternions (w, x, y, z), w >= 0, of rotation matrices (viser's order; scipy's is x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(r, np.float64).reshape(-1, 3, 3)).as_quat()[:, [3, 0, 1, 2]]
+    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
