@@ -202,3 +202,37 @@ def test_untextured_mesh_gets_shaded_grey(tmp_path):
         rgb, depth = r.render(look_at([2.0, 1.5, 1.8], [0.0, 0.0, 0.0], width=48, height=48))
     vals = np.unique(rgb[depth > 0].reshape(-1, 3), axis=0)
     assert len(vals) >= 3  # three visible sides, three shades
+
+
+@pytest.mark.parametrize("kind", ["material", "face_colors"])
+def test_single_color_mesh_is_shaded_in_its_color(tmp_path, kind):
+    """A mesh of one flat color (an OBJ material without texture, or equal face colors) keeps its color, shaded by face normal."""
+    box = trimesh.creation.box((1, 1, 1))
+    color = np.array([200, 100, 50])
+    if kind == "material":
+        f = tmp_path / "box.obj"
+        (tmp_path / "box.mtl").write_text("newmtl red\nKd %.6f %.6f %.6f\n" % tuple(color / 255.0))
+        lines = ["mtllib box.mtl", "usemtl red"] + ["v %.6f %.6f %.6f" % tuple(v) for v in box.vertices]
+        lines += ["f %d %d %d" % tuple(t + 1) for t in box.faces]
+        f.write_text("\n".join(lines) + "\n")
+    else:
+        f = tmp_path / "box.ply"
+        box.visual = trimesh.visual.ColorVisuals(box, face_colors=np.tile(np.append(color, 255), (len(box.faces), 1)))
+        box.export(f)
+    s = scenes.load_scene(f)
+    rgb = np.asarray(s.mesh.visual.face_colors)[:, :3].astype(float)
+    normals = np.asarray(s.mesh.face_normals)
+    shade = scenes.baked_shading(normals)  # the procedural scenes' factor, from the loaded face normals
+    np.testing.assert_allclose(rgb, np.round(color[None] * shade[:, None]), atol=1.0)
+    assert len(np.unique(rgb, axis=0)) >= 3  # the sides differ
+    with RGBDRenderer(s) as r:
+        from raem_jax import look_at
+
+        img, depth = r.render(look_at([2.0, 1.5, 1.8], [0.0, 0.0, 0.0], width=48, height=48))
+    assert len(np.unique(img[depth > 0].reshape(-1, 3), axis=0)) >= 3
+
+
+def test_textured_mesh_keeps_its_texture():
+    """The shading applies to single-color meshes only: a textured OBJ keeps its texture."""
+    s = scenes.load_scene(MESHES / "table" / "table.obj", floor_height=0.0)
+    assert s.mesh.visual.kind == "texture"

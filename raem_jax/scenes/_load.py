@@ -13,7 +13,9 @@ almost no horizontal area (under 1 %) falls back to its lowest vertex. The estim
 recorded as ``Scene.floor_source == "estimated"``.
 
 Meshes without any color get a neutral grey with the same baked Lambertian shading as the
-procedural scenes, so that they show their shape when rendered unlit.
+procedural scenes, so that they show their shape when rendered unlit. So do meshes of one flat
+color (no texture, the same material or face color everywhere, as many CAD and game exports
+have): they keep their color, shaded, since unlit they would render as one uniform patch.
 """
 
 from __future__ import annotations
@@ -186,11 +188,11 @@ def load_scene(
     transform = _transform(scale, up)
     mesh = _read_mesh(p)
     mesh.apply_transform(transform)
-    if not mesh.visual.defined:
-        grey = np.array([0.7, 0.7, 0.7])
+    flat = _single_color(mesh)
+    if flat is not None:
         shade = baked_shading(np.asarray(mesh.face_normals))
         rgba = np.full((len(mesh.faces), 4), 255, dtype=np.uint8)
-        rgba[:, :3] = np.clip(np.round(255 * grey[None] * shade[:, None]), 0, 255).astype(np.uint8)
+        rgba[:, :3] = np.clip(np.round(255 * flat[None] * shade[:, None]), 0, 255).astype(np.uint8)
         mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=rgba)
     if floor_height is None:
         fh = estimate_floor_height(mesh)
@@ -206,6 +208,23 @@ def load_scene(
     if len(waypoints):
         _check_waypoints(scene, Path(path_file))
     return scene
+
+
+def _single_color(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """The mesh's one color (3,) in [0, 1] when it has no texture and one color everywhere; grey 0.7 when none; else None."""
+    visual = mesh.visual
+    if not visual.defined:
+        return np.array([0.7, 0.7, 0.7])
+    if visual.kind == "texture":
+        material = visual.material
+        texture = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
+        if texture is not None:
+            return None
+        return np.asarray(material.main_color[:3], dtype=np.float64) / 255.0
+    colors = np.asarray(visual.face_colors)[:, :3]
+    if np.all(colors == colors[0]):
+        return colors[0].astype(np.float64) / 255.0
+    return None
 
 
 def _check_waypoints(scene: Scene, path_file: Path) -> None:
