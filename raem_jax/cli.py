@@ -362,13 +362,19 @@ def _sweep(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------ raem report
 def _report(args: argparse.Namespace) -> int:
-    from .report import write_report
+    from .report import write_report, write_scale_report
 
     for d in args.dirs:
         if not Path(d).is_dir():
             raise ValueError(f"{d}: not a directory")
     if args.out:
         _check_out(Path(args.out))
+    if args.scale:
+        if not args.out:
+            raise ValueError("report --scale: give --out DIR (the study spans several sweep directories)")
+        report = write_scale_report(args.dirs, args.out)
+        print(f"scale study: {report} (scale.csv and scale_views.png beside it)")
+        return 0
     report = write_report(args.dirs, args.out)
     print(f"report: {report} (tables: table1.md, table2.md, CSV and plots beside it)")
     return 0
@@ -486,6 +492,9 @@ def _parser() -> argparse.ArgumentParser:
                             "See docs/sweeps.md.")
     report.add_argument("dirs", metavar="DIR", nargs="+", help="sweep output directories or run directories")
     report.add_argument("--out", metavar="DIR", help="where to write (default: the first DIR's report/)")
+    report.add_argument("--scale", action="store_true",
+                        help="the scale study instead: FisherRF against RaEM-FisherRF on the scene-seeds they share at every view "
+                             "resolution of the runs (scale.md, scale.csv, scale_views.png in --out)")
     report.set_defaults(func=_report)
 
     view = sub.add_parser("view", help="a finished run (or two sharing stage 1) in 3D in a browser",

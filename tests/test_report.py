@@ -249,8 +249,18 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     assert rows["raem_fisherrf b1=0.2"]["unseen_steps"] == 2 and rows["fisherrf"]["floor_scored"] == 2
     assert rows["fisherrf"]["aim"] == "random / random" and rows["fisherrf"]["stage2_steps"] == 4
     assert rows["oracle"]["per_view"] == pytest.approx([0.9, 0.5, (0.20 + 0.15) / 2])  # _run's steps: 0.9, 0.5, final
+    # paired against FisherRF and RaEM-FisherRF by hand: d = baseline - column over the two scene-seeds
+    d = np.array([0.28 - 0.20, 0.21 - 0.15])
+    against = rows["oracle"]["against"]["fisherrf"]
+    assert against["diff"] == pytest.approx(d.mean()) and against["wins"] == 2 and against["n"] == 2
+    assert against["diff_ci"] == pytest.approx(T975[1] * d.std(ddof=1) / math.sqrt(2))
+    assert rows["raem_fisherrf b1=0.2"]["against"]["fisherrf"]["diff"] == pytest.approx(((0.28 - 0.25) + (0.21 - 0.18)) / 2)
+    assert set(rows["fisherrf"]["against"]) == {"raem_fisherrf b1=0.2"}  # never against itself
+    assert rows["fisherrf"]["by_scene"]["a"]["mean"] == pytest.approx((0.28 + 0.21) / 2)
+    assert rows["fisherrf"]["coverage"]["n"] == 0  # _run writes no coverage
     report = write_report([root]).read_text()
     assert "| oracle | 0.9000 | 0.5000 | 0.1750 |" in report
+    assert f"| oracle | fisherrf | +{100 * d.mean() / 0.245:.1f} % | +{d.mean():.4f} ± " in report
     assert "oracle (diagnostic ceiling)" in report and "| fisherrf | random / random |" in report
 
 
@@ -283,3 +293,60 @@ def test_columns_of_todays_config_form(tmp_path, policy, table, column):
 
     doc = tomllib.loads(f'seed = 0\n[scene]\nname = "alpha"\n[policy]\nname = "{policy}"\n{table}')
     assert column_of(doc) == column
+
+
+def _scale_run(root: Path, width, scene, policy, seed, *, s1, final, masks, seen=None, candidates=10):
+    d = root / f"w={width},scene={scene},policy={policy},seed={seed}"
+    d.mkdir(parents=True)
+    (d / "config.toml").write_text(
+        f'seed = {seed}\n\n[scene]\nname = "{scene}"\n\n[capture]\nwidth = {width}\nheight = {width}\n\n'
+        f'[protocol]\nstage2_candidates = {candidates}\n\n[policy]\nname = "{policy}"\n'
+    )
+    m = {
+        "scene": scene, "policy": policy, "seed": seed, "steps": 4, "views": 4, "w2_mean": final, "w2_joint": 2 * final,
+        "alpha": [0.5], "d_hat": [0.6], "w2_per_waypoint": [final], "closest": [0], "mu": [0.5], "sigma": [0.01],
+        "sigma_hat": 1e-3, "eps": 0.1, "num_gaussians": 100, "w2_mean_after_stage1": s1,
+        "w2_mean_per_step": [0.9, s1, (s1 + final) / 2, final], "raem_mask_sizes_paper_stage2": masks,
+        "mask_sizes_stage2": masks, "mask_seen_stage2": seen if seen is not None else [None] * len(masks), "mask_empty_steps": [],
+    }
+    (d / "metrics.json").write_text(json.dumps(m))
+
+
+def test_scale_table_by_hand(tmp_path):
+    """Two resolutions, FisherRF and RaEM on two shared scene-seeds (a third only at one resolution is left out)."""
+    from raem_jax.report import scale_table, write_scale_report
+
+    root = tmp_path / "scale"
+    # (width, scene, seed) -> (W2 after stage 1, FisherRF final, RaEM final)
+    w2 = {(64, "a", 0): (0.30, 0.28, 0.25), (64, "b", 0): (0.20, 0.19, 0.20),
+          (128, "a", 0): (0.10, 0.09, 0.07), (128, "b", 0): (0.12, 0.12, 0.10), (128, "c", 0): (0.5, 0.5, 0.1)}
+    for (w, scene, seed), (s1, fr, ra) in w2.items():
+        _scale_run(root, w, scene, "fisherrf", seed, s1=s1, final=fr, masks=[3, 5])
+        _scale_run(root, w, scene, "raem_fisherrf", seed, s1=s1, final=ra, masks=[3, 5], seen=[2, 4] if w == 64 else [6, 8])
+    t = scale_table(collect_runs([root]))
+    assert t["scene_seeds"] == [("a", 0), ("b", 0)]
+    rows = {(r["resolution"][0], r["column"]): r for r in t["rows"]}
+    assert list(rows) == [(64, "fisherrf"), (64, "raem_fisherrf b1=0.2"), (128, "fisherrf"), (128, "raem_fisherrf b1=0.2")]
+    r = rows[(128, "raem_fisherrf b1=0.2")]
+    assert r["n"] == 2 and r["candidates"] == [10]
+    assert r["final"]["mean"] == pytest.approx((0.07 + 0.10) / 2)
+    assert r["gain"]["mean"] == pytest.approx(((0.10 - 0.07) + (0.12 - 0.10)) / 2)
+    assert r["seen_share"]["mean"] == pytest.approx(np.mean([0.6, 0.8, 0.6, 0.8])) and r["mask_paper"]["mean"] == pytest.approx(4.0)
+    assert rows[(64, "fisherrf")]["seen_share"]["n"] == 0
+    assert r["per_view"] == pytest.approx([0.9, 0.11, np.mean([(0.10 + 0.07) / 2, (0.12 + 0.10) / 2]), 0.085])
+    d = np.array([0.09 - 0.07, 0.12 - 0.10])
+    p = t["paired"][(128, 128)]
+    assert p["diff"] == pytest.approx(d.mean()) and p["wins"] == 2 and p["n"] == 2
+    assert t["paired"][(64, 64)]["wins"] == 1  # 0.25 < 0.28, 0.20 = 0.20 is no win
+    md = write_scale_report([root], tmp_path / "out").read_text()
+    assert "| 128 x 128 | raem_fisherrf b1=0.2 | 10 |" in md and "a seed 0, b seed 0" in md
+    assert (tmp_path / "out" / "scale_views.png").stat().st_size > 0
+    with open(tmp_path / "out" / "scale.csv") as f:
+        assert len(list(csv.DictReader(f))) == 4
+    with pytest.raises(ValueError, match="two or more resolutions"):
+        write_scale_report([root / "w=64,scene=a,policy=fisherrf,seed=0"], tmp_path / "out2")
+
+
+def test_cli_report_scale_needs_out(results, capsys):
+    assert cli.main(["report", str(results), "--scale"]) == 2
+    assert "--out" in capsys.readouterr().err

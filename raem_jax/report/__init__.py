@@ -28,13 +28,21 @@ scenes (``overall``: every scene and seed):
 - Stage 2 (:func:`stage2_table`): per column, the W2 after stage 1 and at the end, the stage-2
   gain (their difference), the fallbacks (empty and unseen masks), and the share of the oracle
   ceiling's gain, ``sum(gain) / sum(oracle gain)`` over the scene-seeds where the oracle ran; the
-  oracle (a diagnostic) is listed apart, last.
+  oracle (a diagnostic) is listed apart, last; each column's final W2 paired against FisherRF's
+  and RaEM-FisherRF's, and per scene.
+- The scale study (:func:`scale_table`, ``raem report --scale``): FisherRF and RaEM-FisherRF on the
+  scene-seeds they share at every view resolution, with the mask sizes and the share of
+  candidates that see the mask.
 
 A column with no runs is shown as absent (``–`` in Markdown, an empty CSV cell), never as 0;
 runs that failed, did not finish or have a non-finite W2 are listed and left out of the tables.
 """
 
+from .scale import resolution_of, scale_table
 from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, stage2_table, table1, table2
-from .write import write_report
+from .write import write_report, write_scale_report
 
-__all__ = ["ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "stage2_table", "table1", "table2", "write_report"]
+__all__ = [
+    "ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "resolution_of", "scale_table", "stage2_table", "table1",
+    "table2", "write_report", "write_scale_report",
+]

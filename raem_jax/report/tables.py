@@ -17,7 +17,7 @@ from ..experiment.records import RunMetrics
 from ..policies import BETA1, get_policy, policy_names
 
 __all__ = [
-    "ABSENT", "FLOOR", "METRICS", "PAIRS", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
+    "ABSENT", "FLOOR", "METRICS", "PAIRS", "STAGE2_BASELINES", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
     "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE",
     "usable_runs",
 ]
@@ -34,6 +34,8 @@ TABLE2 = (
 #: Table II's paired reference: RaEM-FisherRF with the paper's beta1 (and beta2 = 1).
 TABLE2_REFERENCE = f"raem_fisherrf b1={BETA1:g}"
 METRICS = ("w2_mean", "w2_joint")
+#: The stage-2 table's paired baselines: every column's final W2 against FisherRF's and RaEM-FisherRF's.
+STAGE2_BASELINES = ("fisherrf", "raem_fisherrf")
 ABSENT = "–"
 
 
@@ -308,7 +310,10 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
     the W2 mean), ``gain`` (:func:`mean_ci` of the per-run gain), ``oracle_share`` (None without
     oracle pairs) and ``oracle_pairs``, ``empty_steps``, ``unseen_steps`` and ``stage2_steps``
     (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed),
-    ``per_view`` (the mean over the runs of the W2 mean after each step; None when they differ in steps).
+    ``per_view`` (the mean over the runs of the W2 mean after each step; None when they differ in steps),
+    ``coverage`` (:func:`mean_ci` of the final coverage of the obstacle surface near the path), and
+    ``by_scene`` (scene -> :func:`mean_ci` of the final W2), ``against``: for each of :data:`STAGE2_BASELINES` that ran, the :func:`paired_comparison` of its
+    final W2 with this column's over their common scene-seeds (positive: this column lower).
     """
     ok, _ = usable_runs(runs)
     ok = [r for r in ok if r.metrics.w2_mean_after_stage1 is not None]
@@ -317,9 +322,16 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
     for r in ok:
         if _diagnostic(r.policy):
             oracle[(r.scene, r.seed)] = as_float(r.metrics.w2_mean_after_stage1) - as_float(r.metrics.w2_mean)
+    finals = {c: {(r.scene, r.seed): as_float(r.metrics.w2_mean) for r in ok if r.column == c} for c in columns}
+    baselines = [c for c in (raem_column(ok, p) if p.startswith("raem_") else p for p in STAGE2_BASELINES) if c in finals]
     rows = []
     for column in columns:
         sel = [r for r in ok if r.column == column]
+        against = {}
+        for b in baselines:
+            keys = [k for k in finals[column] if k in finals[b]]
+            if b != column and keys:
+                against[b] = paired_comparison([finals[b][k] for k in keys], [finals[column][k] for k in keys])
         s1 = [as_float(r.metrics.w2_mean_after_stage1) for r in sel]
         final = [as_float(r.metrics.w2_mean) for r in sel]
         gains = {(r.scene, r.seed): a - b for r, a, b in zip(sel, s1, final)}
@@ -339,6 +351,9 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
             "stage2_steps": sum(len(r.metrics.mask_sizes_stage2 or []) for r in sel),
             "floor_scored": sum(len(r.metrics.floor_scored or []) for r in sel),
             "per_view": _per_view(sel),
+            "coverage": mean_ci([as_float(r.metrics.coverage) for r in sel if r.metrics.coverage is not None]),
+            "by_scene": {sc: mean_ci([v for (s_, _), v in finals[column].items() if s_ == sc]) for sc in scenes_of(sel)},
+            "against": against,
         })
     return rows
 

@@ -11,7 +11,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .._checks import atomic_write
-from .plots import plot_points, plot_risk, plot_views
+from .plots import plot_points, plot_risk, plot_scale_views, plot_views
+from .scale import scale_table
 from .tables import (
     ABSENT,
     FLOOR,
@@ -20,6 +21,7 @@ from .tables import (
     TABLE2_REFERENCE,
     as_float,
     collect_runs,
+    mean_ci,
     raem_column,
     scenes_of,
     stage2_table,
@@ -29,7 +31,7 @@ from .tables import (
     usable_runs,
 )
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "write_scale_report"]
 
 
 # ------------------------------------------------------------------------------------ writing
@@ -113,14 +115,37 @@ def _table1_md(rows, metric) -> str:
 def _stage2_md(rows) -> str:
     lines = [
         "| column | heading rule (stage 1 / 2) | W2 after stage 1 | final W2 | stage-2 gain | share of the oracle's gain (pairs) "
-        "| fallbacks: empty / unseen mask (stage-2 steps) | floor splats scored |",
-        "|---|---|---|---|---|---|---|---|",
+        "| fallbacks: empty / unseen mask (stage-2 steps) | floor splats scored | coverage |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         name = f"{r['column']} (diagnostic ceiling)" if r["diagnostic"] else r["column"]
         share = ABSENT if r["oracle_share"] is None else f"{100 * r['oracle_share']:.0f} % ({r['oracle_pairs']})"
         lines.append(f"| {name} | {r['aim']} | {_cell(r['after_stage1'])} | {_cell(r['final'])} | {_cell(r['gain'])} | {share} "
-                     f"| {r['empty_steps']} / {r['unseen_steps']} ({r['stage2_steps']}) | {r['floor_scored']} |")
+                     f"| {r['empty_steps']} / {r['unseen_steps']} ({r['stage2_steps']}) | {r['floor_scored']} | {_cell(r['coverage'])} |")
+    return "\n".join(lines)
+
+
+def _against_md(rows) -> str:
+    """Each column's final W2 paired against FisherRF's and RaEM-FisherRF's (same scene and seed)."""
+    lines = [
+        "| column | against | reduction | paired Δ (baseline − column) [95 % CI] | p | column lower |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        for base, p in r["against"].items():
+            red, diff, pv, wins = _paired_cells(p)
+            lines.append(f"| {r['column']} | {base} | {red} | {diff} | {pv} | {wins} |")
+    return "\n".join(lines) if len(lines) > 2 else "No column shares scene-seeds with FisherRF or RaEM-FisherRF."
+
+
+def _by_scene_md(rows, scenes) -> str:
+    """The final W2 of each stage-2 column per scene."""
+    if not rows:
+        return "No run with a stage 2."
+    lines = ["| scene | " + " | ".join(r["column"] for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    for scene in scenes:
+        lines.append(f"| {scene} | " + " | ".join(_cell(r["by_scene"].get(scene, mean_ci([]))) for r in rows) + " |")
     return "\n".join(lines)
 
 
@@ -271,6 +296,15 @@ def _markdown(dirs, runs, ok, notes, scenes, tables: dict, plots) -> list[str]:
         "",
         _stage2_md(tables["stage2"]),
         "",
+        "Each column's final W2 paired against FisherRF's and RaEM-FisherRF's on the same scene and seed (one shared "
+        "stage 1); Δ = baseline − column (positive: the column lower), every scene pooled:",
+        "",
+        _against_md(tables["stage2"]),
+        "",
+        "Final W2 per scene (mean ± 95 % half-width over seeds, runs):",
+        "",
+        _by_scene_md(tables["stage2"], scenes),
+        "",
         "W2 mean after each step (step 0: the initial view), averaged over every scene and seed of the column:",
         "",
         _per_view_md(tables["stage2"]),
@@ -322,3 +356,76 @@ def _left_out_md(out: Path, runs) -> list[str]:
         md.append("None.")
     md += ["", "Every run with its status: [runs.csv](runs.csv)."]
     return md
+
+
+# ------------------------------------------------------------------------------------ the scale study
+SCALE_CSV = ("width", "height", "column", "n", "candidates", "after_stage1", "after_stage1_ci", "final", "final_ci", "gain", "gain_ci",
+             "mask_paper", "mask_paper_ci", "seen_share", "seen_share_ci", "pairs", "diff_mean", "diff_ci", "p_value", "raem_wins")
+
+
+def _res(res) -> str:
+    return f"{res[0]} x {res[1]}"
+
+
+def write_scale_report(dirs: Sequence, out_dir) -> Path:
+    """Write the scale study (:func:`~raem_jax.report.scale.scale_table`) for the runs under ``dirs``.
+
+    **Arguments:**
+
+    - ``dirs``: sweep or run directories, typically one per resolution.
+    - ``out_dir``: where to write ``scale.md``, ``scale.csv`` and ``scale_views.png``.
+
+    **Returns:** The path of ``scale.md``. Raises ``ValueError`` when no scene-seed has FisherRF and
+    RaEM-FisherRF runs at two or more resolutions.
+    """
+    if not dirs:
+        raise ValueError("report: give at least one directory")
+    t = scale_table(collect_runs(dirs))
+    resolutions = sorted({r["resolution"] for r in t["rows"]})
+    if len(resolutions) < 2 or not t["scene_seeds"]:
+        raise ValueError(f"scale report: need FisherRF and RaEM-FisherRF runs of the same scene-seeds at two or more resolutions; "
+                         f"found resolutions {[_res(r) for r in resolutions]} with {len(t['scene_seeds'])} common scene-seeds")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_rows = []
+    for r in t["rows"]:
+        p = t["paired"].get(r["resolution"], {}) if r["column"] != "fisherrf" else {}
+        csv_rows.append([*r["resolution"], r["column"], r["n"], ";".join(map(str, r["candidates"])),
+                         *(r[k][f] for k in ("after_stage1", "final", "gain", "mask_paper", "seen_share") for f in ("mean", "ci")),
+                         p.get("n"), p.get("diff"), p.get("diff_ci"), p.get("p"), p.get("wins")])
+    _write_text(out / "scale.csv", _csv(SCALE_CSV, csv_rows))
+    plot_scale_views(out / "scale_views.png", t["rows"])
+    lines = [
+        "# Scale study: FisherRF against RaEM-FisherRF at several view resolutions",
+        "",
+        f"Inputs: {', '.join(f'`{d}`' for d in dirs)}. Scene-seeds where both ran at every resolution: "
+        + ", ".join(f"{s} seed {k}" for s, k in t["scene_seeds"]) + ".",
+        "",
+        "Each cell: mean ± 95 % Student-t half-width (n). Mask: |M(p)| with the paper's beta1 = 0.2, beta2 = 1 on the map each "
+        "stage-2 step selected on (every stage-2 step of the column's runs). Seen: the share of a stage-2 step's candidates that "
+        "see RaEM's mask (RaEM's runs only). Paired: Δ = FisherRF − RaEM final W2 (positive: RaEM lower).",
+        "",
+        "| resolution | column | candidates | W2 after stage 1 | final W2 | stage-2 gain | mask size | candidates seeing the mask |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in t["rows"]:
+        seen = r["seen_share"]
+        seen_cell = ABSENT if not seen["n"] else f"{100 * seen['mean']:.0f} %" + (f" ± {100 * seen['ci']:.0f}" if seen["ci"] is not None else "")
+        mask = r["mask_paper"]
+        mask_cell = ABSENT if not mask["n"] else f"{mask['mean']:.1f}" + (f" ± {mask['ci']:.1f}" if mask["ci"] is not None else "")
+        lines.append(f"| {_res(r['resolution'])} | {r['column']} | {', '.join(map(str, r['candidates']))} | {_cell(r['after_stage1'])} "
+                     f"| {_cell(r['final'])} | {_cell(r['gain'])} | {mask_cell} | {seen_cell} |")
+    lines += ["", "| resolution | reduction | paired Δ (FisherRF − RaEM) [95 % CI] | p | RaEM lower |", "|---|---|---|---|---|"]
+    for res in resolutions:
+        red, diff, pv, wins = _paired_cells(t["paired"].get(res))
+        lines.append(f"| {_res(res)} | {red} | {diff} | {pv} | {wins} |")
+    lines += ["", "W2 mean after each step (step 0: the initial view):", ""]
+    steps = max((len(r["per_view"]) for r in t["rows"] if r["per_view"]), default=0)
+    lines += ["| resolution | column | " + " | ".join(f"after {k}" for k in range(steps)) + " |", "|---|---|" + "---|" * steps]
+    for r in t["rows"]:
+        cells = [f"{x:.4f}" for x in (r["per_view"] or [])]
+        lines.append(f"| {_res(r['resolution'])} | {r['column']} | " + " | ".join(cells + [ABSENT] * (steps - len(cells))) + " |")
+    lines += ["", "CSV: [scale.csv](scale.csv). Plot: ![W2 after each view](scale_views.png)", ""]
+    report = out / "scale.md"
+    _write_text(report, "\n".join(lines))
+    return report
