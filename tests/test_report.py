@@ -258,6 +258,9 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     assert set(rows["fisherrf"]["against"]) == {"raem_fisherrf b1=0.2"}  # never against itself
     assert rows["fisherrf"]["by_scene"]["a"]["mean"] == pytest.approx((0.28 + 0.21) / 2)
     assert rows["fisherrf"]["coverage"]["n"] == 0  # _run writes no coverage
+    # _run's waypoints: d_hat 0.6, 0.45, 0.2 (the last critical), W2 equal at each: both classes hold the run's W2
+    assert rows["oracle"]["critical"]["mean"] == pytest.approx((0.20 + 0.15) / 2)
+    assert rows["oracle"]["rest"]["n"] == 2
     report = write_report([root]).read_text()
     assert "| oracle | 0.9000 | 0.5000 | 0.1750 |" in report
     assert f"| oracle | fisherrf | +{100 * d.mean() / 0.245:.1f} % | +{d.mean():.4f} ± " in report

@@ -17,7 +17,7 @@ from ..experiment.records import RunMetrics
 from ..policies import BETA1, get_policy, policy_names
 
 __all__ = [
-    "ABSENT", "FLOOR", "METRICS", "PAIRS", "STAGE2_BASELINES", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
+    "ABSENT", "CRITICAL_CLEARANCE", "FLOOR", "METRICS", "PAIRS", "STAGE2_BASELINES", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
     "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE",
     "usable_runs",
 ]
@@ -34,6 +34,8 @@ TABLE2 = (
 #: Table II's paired reference: RaEM-FisherRF with the paper's beta1 (and beta2 = 1).
 TABLE2_REFERENCE = f"raem_fisherrf b1={BETA1:g}"
 METRICS = ("w2_mean", "w2_joint")
+#: A waypoint is critical when its true clearance d_hat_k is at most this (m): the stage-2 table's waypoint classes.
+CRITICAL_CLEARANCE = 0.3
 #: The stage-2 table's paired baselines: every column's final W2 against FisherRF's and RaEM-FisherRF's.
 STAGE2_BASELINES = ("fisherrf", "raem_fisherrf")
 ABSENT = "–"
@@ -312,7 +314,9 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
     (summed), ``floor_scored`` (waypoints whose final AV@R-closest Gaussian is a floor splat, summed),
     ``per_view`` (the mean over the runs of the W2 mean after each step; None when they differ in steps),
     ``coverage`` (:func:`mean_ci` of the final coverage of the obstacle surface near the path), and
-    ``by_scene`` (scene -> :func:`mean_ci` of the final W2), ``against``: for each of :data:`STAGE2_BASELINES` that ran, the :func:`paired_comparison` of its
+    ``critical`` and ``rest`` (:func:`mean_ci` over the runs of a run's mean final W2 over its waypoints
+    with a true clearance of at most :data:`CRITICAL_CLEARANCE`, and over the others; runs without
+    such waypoints are left out of that class), ``by_scene`` (scene -> :func:`mean_ci` of the final W2), ``against``: for each of :data:`STAGE2_BASELINES` that ran, the :func:`paired_comparison` of its
     final W2 with this column's over their common scene-seeds (positive: this column lower).
     """
     ok, _ = usable_runs(runs)
@@ -352,10 +356,26 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
             "floor_scored": sum(len(r.metrics.floor_scored or []) for r in sel),
             "per_view": _per_view(sel),
             "coverage": mean_ci([as_float(r.metrics.coverage) for r in sel if r.metrics.coverage is not None]),
+            **_waypoint_classes(sel),
             "by_scene": {sc: mean_ci([v for (s_, _), v in finals[column].items() if s_ == sc]) for sc in scenes_of(sel)},
             "against": against,
         })
     return rows
+
+
+def _waypoint_classes(runs: Sequence[ReportRun]) -> dict:
+    """``critical`` and ``rest``: :func:`mean_ci` over ``runs`` of each run's mean W2 over its waypoints of that class."""
+    out = {"critical": [], "rest": []}
+    for r in runs:
+        w2 = np.asarray([as_float(x) for x in (r.metrics.w2_per_waypoint or [])], np.float64)
+        d_hat = np.asarray([as_float(x) for x in (r.metrics.d_hat or [])], np.float64)
+        if len(w2) == 0 or len(w2) != len(d_hat):
+            continue
+        critical = d_hat <= CRITICAL_CLEARANCE
+        for key, sel in (("critical", critical), ("rest", ~critical)):
+            if sel.any():
+                out[key].append(float(w2[sel].mean()))
+    return {k: mean_ci(v) for k, v in out.items()}
 
 
 def _per_view(runs: Sequence[ReportRun]) -> list[float] | None:

@@ -15,6 +15,7 @@ from .plots import plot_points, plot_risk, plot_scale_views, plot_views
 from .scale import scale_table
 from .tables import (
     ABSENT,
+    CRITICAL_CLEARANCE,
     FLOOR,
     METRICS,
     PAIRS,
@@ -137,6 +138,16 @@ def _against_md(rows) -> str:
             red, diff, pv, wins = _paired_cells(p)
             lines.append(f"| {r['column']} | {base} | {red} | {diff} | {pv} | {wins} |")
     return "\n".join(lines) if len(lines) > 2 else "No column shares scene-seeds with FisherRF or RaEM-FisherRF."
+
+
+def _classes_md(rows) -> str:
+    """The final W2 of each stage-2 column at critical waypoints and at the rest."""
+    if not rows:
+        return "No run with a stage 2."
+    lines = ["| waypoints | " + " | ".join(r["column"] for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    for key, name in (("critical", "critical"), ("rest", "the rest")):
+        lines.append(f"| {name} | " + " | ".join(_cell(r[key]) for r in rows) + " |")
+    return "\n".join(lines)
 
 
 def _by_scene_md(rows, scenes) -> str:
@@ -300,6 +311,11 @@ def _markdown(dirs, runs, ok, notes, scenes, tables: dict, plots) -> list[str]:
         "stage 1); Δ = baseline − column (positive: the column lower), every scene pooled:",
         "",
         _against_md(tables["stage2"]),
+        "",
+        f"Final W2 by waypoint class (critical: a true clearance of at most {CRITICAL_CLEARANCE:g} m; a run's mean over its "
+        "waypoints of the class, then mean ± 95 % half-width over the runs that have any):",
+        "",
+        _classes_md(tables["stage2"]),
         "",
         "Final W2 per scene (mean ± 95 % half-width over seeds, runs):",
         "",
