@@ -262,6 +262,7 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     assert rows["oracle"]["critical"]["mean"] == pytest.approx((0.20 + 0.15) / 2)
     assert rows["oracle"]["rest"]["n"] == 2
     report = write_report([root]).read_text()
+    assert "No run recorded its wall time." in report  # _run writes none
     assert "| oracle | 0.9000 | 0.5000 | 0.1750 |" in report
     assert f"| oracle | fisherrf | +{100 * d.mean() / 0.245:.1f} % | +{d.mean():.4f} ± " in report
     assert "oracle (diagnostic ceiling)" in report and "| fisherrf | random / random |" in report
@@ -348,6 +349,22 @@ def test_scale_table_by_hand(tmp_path):
         assert len(list(csv.DictReader(f))) == 4
     with pytest.raises(ValueError, match="two or more resolutions"):
         write_scale_report([root / "w=64,scene=a,policy=fisherrf,seed=0"], tmp_path / "out2")
+
+
+def test_wall_table_means_per_phase(tmp_path):
+    from raem_jax.report.tables import PHASES, wall_table
+
+    root = tmp_path / "w"
+    for seed, (run, fit) in enumerate([(100.0, 60.0), (140.0, 80.0)]):
+        d = _run(root, "a", "fisherrf", seed, 0.1)
+        m = json.loads((d / "metrics.json").read_text())
+        m["wall_s"] = {"run": run, "fit": fit, "score": 10.0 * (seed + 1)}
+        (d / "metrics.json").write_text(json.dumps(m))
+    (row,) = wall_table(collect_runs([root]))
+    assert row["run"]["mean"] == pytest.approx(120.0) and row["run"]["ci"] == pytest.approx(T975[1] * np.std([100, 140], ddof=1) / math.sqrt(2))
+    assert row["fit"] == pytest.approx(70.0) and row["score"] == pytest.approx(15.0) and row["oracle"] == 0.0
+    assert set(PHASES) <= set(row)
+    assert "| fisherrf | 120.0 ± 254.1 (2) | 0.0 | 15.0 | 0.0 | 0.0 | 70.0 | 0.0 |" in write_report([root]).read_text()
 
 
 def test_cli_report_scale_needs_out(results, capsys):

@@ -18,7 +18,7 @@ from ..policies import BETA1, get_policy, policy_names
 
 __all__ = [
     "ABSENT", "CRITICAL_CLEARANCE", "FLOOR", "METRICS", "PAIRS", "STAGE2_BASELINES", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
-    "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE",
+    "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE", "PHASES", "wall_table",
     "usable_runs",
 ]
 
@@ -359,6 +359,28 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
             **_waypoint_classes(sel),
             "by_scene": {sc: mean_ci([v for (s_, _), v in finals[column].items() if s_ == sc]) for sc in scenes_of(sel)},
             "against": against,
+        })
+    return rows
+
+
+#: The phases of a run's ``wall_s`` that the wall-time table lists, in order.
+PHASES = ("sample", "score", "oracle", "capture", "fit", "evaluate")
+
+
+def wall_table(runs: Sequence[ReportRun]) -> list[dict]:
+    """Wall time per column: ``column``, ``run`` (:func:`mean_ci` of ``wall_s["run"]``, the run's own
+    process time, s) and, per phase of :data:`PHASES`, the mean over the runs of its time summed over
+    the run's steps (a stage 1 shared from another run counts with the time it took there)."""
+    ok, _ = usable_runs(runs)
+    rows = []
+    for column in dict.fromkeys(r.column for r in ok):
+        walls = [r.metrics.wall_s for r in ok if r.column == column and r.metrics.wall_s]
+        if not walls:
+            continue
+        rows.append({
+            "column": column,
+            "run": mean_ci([as_float(w["run"]) for w in walls if "run" in w]),
+            **{p: float(np.mean([as_float(w.get(p, 0.0)) for w in walls])) for p in PHASES},
         })
     return rows
 

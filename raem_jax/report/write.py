@@ -19,6 +19,7 @@ from .tables import (
     FLOOR,
     METRICS,
     PAIRS,
+    PHASES,
     TABLE2_REFERENCE,
     as_float,
     collect_runs,
@@ -30,17 +31,18 @@ from .tables import (
     table2,
     table2_columns,
     usable_runs,
+    wall_table,
 )
 
 __all__ = ["write_report", "write_scale_report"]
 
 
 # ------------------------------------------------------------------------------------ writing
-def _cell(s: dict) -> str:
+def _cell(s: dict, digits: int = 4) -> str:
     if not s["n"]:
         return ABSENT
-    ci = f" ± {s['ci']:.4f}" if s["ci"] is not None else ""
-    return f"{s['mean']:.4f}{ci} ({s['n']})"
+    ci = f" ± {s['ci']:.{digits}f}" if s["ci"] is not None else ""
+    return f"{s['mean']:.{digits}f}{ci} ({s['n']})"
 
 
 def _csv(header, rows) -> str:
@@ -147,6 +149,16 @@ def _classes_md(rows) -> str:
     lines = ["| waypoints | " + " | ".join(r["column"] for r in rows) + " |", "|---|" + "---|" * len(rows)]
     for key, name in (("critical", "critical"), ("rest", "the rest")):
         lines.append(f"| {name} | " + " | ".join(_cell(r[key]) for r in rows) + " |")
+    return "\n".join(lines)
+
+
+def _wall_md(rows) -> str:
+    """Wall time per column: the run's own process time and the mean time per phase over its steps."""
+    if not rows:
+        return "No run recorded its wall time."
+    lines = ["| column | run [s] | " + " | ".join(f"{p} [s]" for p in PHASES) + " |", "|---|---|" + "---|" * len(PHASES)]
+    for r in rows:
+        lines.append(f"| {r['column']} | {_cell(r['run'], 1)} | " + " | ".join(f"{r[p]:.1f}" for p in PHASES) + " |")
     return "\n".join(lines)
 
 
@@ -334,6 +346,14 @@ def _markdown(dirs, runs, ok, notes, scenes, tables: dict, plots) -> list[str]:
         tables["table2"],
         "",
         "CSV: [table2.csv](table2.csv) (W2 joint too).",
+        "",
+        "## Wall time",
+        "",
+        "Per column, mean over its runs: the run's own process time (mean ± 95 % half-width, runs) and each phase summed over "
+        "the run's steps (a stage 1 shared from another run counts with the time it took there), as `metrics.json` records them. "
+        "Runs that shared the cores with others are slower than one alone.",
+        "",
+        _wall_md(wall_table(ok)),
         "",
         "## Plots",
         "",
