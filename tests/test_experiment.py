@@ -257,7 +257,12 @@ def test_shipped_configs_load():
     quick = load_experiment_config(QUICK)
     assert quick.policy.policy().beta1 != 0.2  # the demo's departure from the paper, stated in quick.toml
     assert "beta1" in QUICK.read_text().split("[scene]")[0]
-    for cfg in (paper, cpu, quick):
+    # the tables' scale: the paper's protocol at 128 x 128 (everything else the paper's)
+    cpu128 = load_experiment_config(CONFIGS / "cpu128.toml")
+    assert cpu128 == dataclasses.replace(paper, capture=dataclasses.replace(paper.capture, width=128, height=128))
+    monastery = load_experiment_config(CONFIGS / "monastery.toml")  # the mesh itself is fetched by a script
+    assert monastery.scene.up == "y" and Path(monastery.scene.path).is_file() and monastery.protocol == cpu128.protocol
+    for cfg in (paper, cpu, quick, cpu128):
         assert load_experiment_config(tomllib.loads(dump_experiment_config(cfg))) == cfg
 
 

@@ -148,6 +148,16 @@ def test_shipped_sweeps_expand():
     added = [r for r in new.runs if r.name not in ran]
     assert {r.config.policy.name for r in added} == {"risk_eig", "risk_eig_variance", "risk_eig_coverage"} and len(added) == 30
     assert {stage1_key(r.config) for r in added} == {stage1_key(r.config) for r in old.runs}
+    # at scale: Table I on 8 scenes with every stage-2 policy from one stage 1 per scene-seed; the scale study's rows
+    t128 = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128.toml")
+    assert len(t128.runs) == 3 * 8 * 9 and {r.config.capture.width for r in t128.runs} == {128}
+    assert len({stage1_key(r.config) for r in t128.runs}) == 3 * 8 and {stage1_policy(r.config) for r in t128.runs} == {"fisherrf"}
+    assert {r.config.scene.name for r in t128.runs} >= {"apartment_0", "apartment_1", "apartment_2"}
+    assert [r.config.policy.name for r in t128.runs[:16:8]] == ["fisherrf", "raem_fisherrf"]  # a policy on all 8 scenes first
+    for f, width, n in (("scale_64.toml", 64, 6), ("paper_subset.toml", 256, 12)):
+        runs = load_sweep(ROOT / "experiments" / "sweeps" / f).runs
+        assert len(runs) == n and {r.config.capture.width for r in runs} == {width}
+        assert {r.config.protocol.stage2_candidates for r in runs} == {250}
     s1 = load_sweep(ROOT / "experiments" / "sweeps" / "risk_eig_s1.toml")
     assert len(s1.runs) == 10 and {stage1_policy(r.config) for r in s1.runs} == {"risk_eig_s1"}
 
