@@ -154,7 +154,7 @@ def test_shipped_sweeps_expand():
     assert len({stage1_key(r.config) for r in t128.runs}) == 3 * 8 and {stage1_policy(r.config) for r in t128.runs} == {"fisherrf"}
     assert {r.config.scene.name for r in t128.runs} >= {"apartment_0", "apartment_1", "apartment_2"}
     assert [r.config.policy.name for r in t128.runs[:16:8]] == ["fisherrf", "raem_fisherrf"]  # a policy on all 8 scenes first
-    for f, width, n in (("scale_64.toml", 64, 6), ("paper_subset.toml", 256, 12)):
+    for f, width, n in (("scale_64.toml", 64, 6), ("paper_subset.toml", 256, 12), ("table2_128.toml", 128, 99)):
         runs = load_sweep(ROOT / "experiments" / "sweeps" / f).runs
         assert len(runs) == n and {r.config.capture.width for r in runs} == {width}
         assert {r.config.protocol.stage2_candidates for r in runs} == {250}
