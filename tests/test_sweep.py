@@ -154,6 +154,9 @@ def test_shipped_sweeps_expand():
     assert len({stage1_key(r.config) for r in t128.runs}) == 3 * 8 and {stage1_policy(r.config) for r in t128.runs} == {"fisherrf"}
     assert {r.config.scene.name for r in t128.runs} >= {"apartment_0", "apartment_1", "apartment_2"}
     assert [r.config.policy.name for r in t128.runs[:16:8]] == ["fisherrf", "raem_fisherrf"]  # a policy on all 8 scenes first
+    core = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128_core.toml")  # its first part: the same names and configs
+    full = {r.name: dump_experiment_config(r.config) for r in t128.runs}
+    assert len(core.runs) == 24 and all(dump_experiment_config(r.config) == full.get(r.name) for r in core.runs)
     for f, width, n in (("scale_64.toml", 64, 6), ("paper_subset.toml", 256, 12), ("table2_128.toml", 128, 99)):
         runs = load_sweep(ROOT / "experiments" / "sweeps" / f).runs
         assert len(runs) == n and {r.config.capture.width for r in runs} == {width}
