@@ -14,10 +14,8 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Sequence
 
-import numpy as np
-
 from ..experiment import load_run_config
-from .tables import ReportRun, as_float, mean_ci, paired_comparison, raem_column
+from .tables import ReportRun, _per_view, as_float, mean_ci, paired_comparison, raem_column
 
 __all__ = ["resolution_of", "scale_table"]
 
@@ -71,8 +69,6 @@ def scale_table(runs: Sequence[ReportRun]) -> dict:
             final = [as_float(r.metrics.w2_mean) for r in sel]
             finals[col] = final
             seen = [as_float(s) / _candidates(r) for r in sel for s in (r.metrics.mask_seen_stage2 or []) if s is not None]
-            steps = [[as_float(w) for w in (r.metrics.w2_mean_per_step or [])] for r in sel]
-            same = bool(steps) and len({len(s) for s in steps}) == 1 and bool(steps[0])
             rows.append({
                 "resolution": res,
                 "column": col,
@@ -83,7 +79,7 @@ def scale_table(runs: Sequence[ReportRun]) -> dict:
                 "gain": mean_ci([a - b for a, b in zip(s1, final)]),
                 "mask_paper": mean_ci(_flat(r.metrics.raem_mask_sizes_paper_stage2 for r in sel)),
                 "seen_share": mean_ci(seen),
-                "per_view": np.mean(np.asarray(steps, np.float64), axis=0).tolist() if same else None,
+                "per_view": _per_view(sel),
             })
         if common:
             paired[res] = paired_comparison(finals[BASELINE], finals[raem])
