@@ -7,14 +7,20 @@ timings that justify them are in ``docs/benchmarks.md``.
 =========================  ==================================  ===========================
 fast path                  what it does                        plain version
 =========================  ==================================  ===========================
-:func:`sort_keys`          NumPy sort in a host callback       ``jnp.sort`` (non-CPU)
-                           on the CPU backend (its own
+:func:`sort_keys`          NumPy sort in a host callback       ``jnp.sort`` (non-CPU, or
+                           on the CPU backend (its own         ``RAEM_HOST_SORT=0``)
                            primitive, :data:`host_sort_p`)
 :func:`spatial_argsort`    NumPy sort of (code, position)      ``jnp.argsort``
                            keys when eager on CPU
 :func:`run_chunks`         host threads, ``workers`` at once   one call after the other
 :func:`rounding_zero`      a runtime 0 that pins rounding      the constant 0
 =========================  ==================================  ===========================
+
+JAX never writes a program with a host callback to its persistent compilation cache, so on the
+CPU the renderer's, the mapping step's and the Fisher passes' programs are compiled afresh in every
+process. ``RAEM_HOST_SORT=0`` in the environment (read once, at import) makes :func:`sort_keys` the
+plain sort everywhere: every program is then cacheable, for work that compiles more than it
+computes (the test suite, short runs in many processes); the results are the same (integer keys).
 
 The Fisher diagonal's two strips per view (``raem_jax.fisher._views.strips``) is the one fast
 path that needs a camera, so it lives there, beside its plain whole-view version.
@@ -23,6 +29,7 @@ path that needs a camera, so it lives there, beside its plain whole-view version
 from __future__ import annotations
 
 import concurrent.futures
+import os
 from collections.abc import Callable
 
 import jax
@@ -33,7 +40,7 @@ from jax.interpreters import batching, mlir
 
 from ._checks import is_traced
 
-__all__ = ["host_sort_p", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
+__all__ = ["HOST_SORT", "host_sort_p", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_host", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
 
 
 # ---------------------------------------------------------------------------------- sorting
@@ -67,19 +74,36 @@ mlir.register_lowering(host_sort_p, mlir.lower_fun(lambda keys: jnp.sort(keys, a
 batching.primitive_batchers[host_sort_p] = _host_sort_batch
 
 
+def _host_sort_setting(value: str) -> bool:
+    """``RAEM_HOST_SORT``'s value as a bool: ``1`` (the default) or ``0``."""
+    if value not in ("0", "1"):
+        raise ValueError(f"RAEM_HOST_SORT must be 1 (the CPU's host sort, the default) or 0 (the plain sort), got {value!r}")
+    return value == "1"
+
+
+#: Whether :func:`sort_keys` takes the host sort on the CPU backend (``RAEM_HOST_SORT``, read at import).
+HOST_SORT = _host_sort_setting(os.environ.get("RAEM_HOST_SORT", "1"))
+
+
 def sort_keys_plain(keys):
     """The plain ascending sort, ``jnp.sort``."""
     return jnp.sort(keys)
 
 
+def sort_keys_host(keys):
+    """The fast path: on the CPU backend NumPy's vectorized sort through a host callback (faster than
+    XLA's comparator sort, ``docs/benchmarks.md``); on every other backend :func:`sort_keys_plain`."""
+    return jax.lax.platform_dependent(keys, cpu=host_sort_p.bind, default=sort_keys_plain)
+
+
 def sort_keys(keys):
     """Ascending sort of one unsigned-integer key array (the renderer's only sort primitive).
 
-    On the CPU backend NumPy's vectorized sort through a host callback (faster than XLA's comparator
-    sort, ``docs/benchmarks.md``); on every other backend :func:`sort_keys_plain`. Equal keys are
-    identical, so both give the same result.
+    :func:`sort_keys_host` where :data:`HOST_SORT` (the default), else :func:`sort_keys_plain`.
+    Equal keys are identical, so both give the same result. The choice is made when a function is
+    traced: set ``RAEM_HOST_SORT`` before the process compiles anything.
     """
-    return jax.lax.platform_dependent(keys, cpu=host_sort_p.bind, default=sort_keys_plain)
+    return sort_keys_host(keys) if HOST_SORT else sort_keys_plain(keys)
 
 
 def spatial_argsort_plain(codes):

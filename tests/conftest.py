@@ -1,11 +1,34 @@
 """Test-wide settings: float64 available (references run in float64), offscreen EGL for pyrender,
-the ``own_checks`` and ``user_precision`` markers (see ``pyproject.toml``), and how the files are
-shared out among pytest-xdist's workers (``bash dev.sh test`` runs ``--dist loadfile``)."""
+one compilation cache for the whole run, the ``own_checks`` and ``user_precision`` markers (see
+``pyproject.toml``), and how the files are shared out among pytest-xdist's workers (``bash dev.sh
+test`` runs ``--dist loadfile``)."""
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+# ------------------------------------------------------------------------------ compiling
+# Most of the suite's time is XLA compiling the same programs in many processes: both xdist
+# workers, the notebook's kernel, the subprocesses of the CLI and README tests, the sweeps' pools.
+# They share JAX's persistent compilation cache in one folder for the run (set here, in the
+# controller, before the workers start; inherited by every process below it). JAX caches no program
+# with a host callback, so the suite takes the plain sort (RAEM_HOST_SORT=0, the same results);
+# tests/test_backend.py tests the host sort itself. Set either variable to keep your own.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="raem-tests-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("RAEM_HOST_SORT", "0")
+
+
+def pytest_unconfigure(config):
+    """The run's compilation cache goes with the process that made it (the controller)."""
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 import jax  # noqa: E402
 import jaxtyping  # noqa: E402

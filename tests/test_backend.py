@@ -11,7 +11,43 @@ from raem_jax.camera import look_at
 
 def test_sort_keys_equals_the_plain_sort():
     keys = jnp.asarray(np.random.default_rng(0).integers(0, 2**32 - 1, 5000, dtype=np.uint32))
-    np.testing.assert_array_equal(jax.jit(_backend.sort_keys)(keys), _backend.sort_keys_plain(keys))
+    np.testing.assert_array_equal(jax.jit(_backend.sort_keys_host)(keys), _backend.sort_keys_plain(keys))
+
+
+@pytest.mark.parametrize("host", [True, False])
+def test_sort_keys_takes_the_path_that_host_sort_names(monkeypatch, host):
+    """``HOST_SORT`` (``RAEM_HOST_SORT``) picks the host sort on the CPU or the plain sort everywhere."""
+    monkeypatch.setattr(_backend, "HOST_SORT", host)
+    keys = np.random.default_rng(8).integers(0, 2**32 - 1, (2, 911), dtype=np.uint32)
+    lowered = jax.jit(lambda k: _backend.sort_keys(k)).lower(keys)  # a fresh function: traced now
+    assert ("python_cpu_callback" in lowered.as_text()) == (host and jax.default_backend() == "cpu")
+    np.testing.assert_array_equal(lowered.compile()(keys), np.sort(keys, axis=-1))
+
+
+@pytest.mark.parametrize("value, want", [("1", True), ("0", False), ("yes", None), ("", None)])
+def test_host_sort_setting_is_1_or_0(value, want):
+    if want is None:
+        with pytest.raises(ValueError, match="RAEM_HOST_SORT must be 1 .* or 0 .*got"):
+            _backend._host_sort_setting(value)
+    else:
+        assert _backend._host_sort_setting(value) is want
+
+
+def test_a_render_is_the_same_with_either_sort(monkeypatch):
+    """The whole renderer (its tile binning and depth order) gives bitwise the same images with either sort."""
+    from raem_jax import Gaussians, render
+
+    rng = np.random.default_rng(9)
+    g = Gaussians.create(np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(3, 5, 300)], 0.08, 0.6, rng.uniform(size=(300, 3)))
+    cam = look_at([0, 0, 0], [0, 0, 1], [0, -1, 0], width=40, height=32)
+    out = {}
+    for host in (True, False):
+        monkeypatch.setattr(_backend, "HOST_SORT", host)
+        jax.clear_caches()  # the choice is made when a function is traced
+        out[host] = render(g, cam)
+    assert float(out[True].silhouette.mean()) > 0.2  # the Gaussians cover much of the view
+    for a, b in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_spatial_argsort_equals_the_plain_argsort():
@@ -45,7 +81,7 @@ def test_host_sort_callback_sorts_numpy_buffers(monkeypatch):
 
     monkeypatch.setattr(_backend, "_numpy_sort", spy)
     keys = np.random.default_rng(4).integers(0, 2**32 - 1, (3, 1237), dtype=np.uint32)  # a shape lowered only here
-    lowered = jax.jit(_backend.sort_keys).lower(keys)
+    lowered = jax.jit(_backend.sort_keys_host).lower(keys)
     assert "python_cpu_callback" in lowered.as_text()
     np.testing.assert_array_equal(lowered.compile()(keys), np.sort(keys, axis=-1))
     assert seen == [np.ndarray]
@@ -54,7 +90,7 @@ def test_host_sort_callback_sorts_numpy_buffers(monkeypatch):
 @pytest.mark.parametrize("axis", [0, 1, 2])
 def test_host_sort_batches_along_any_axis(axis):
     keys = np.random.default_rng(5).integers(0, 2**32 - 1, (4, 5, 6), dtype=np.uint32)
-    got = jax.jit(jax.vmap(_backend.sort_keys, axis, axis))(keys)
+    got = jax.jit(jax.vmap(_backend.sort_keys_host, axis, axis))(keys)
     np.testing.assert_array_equal(got, np.sort(keys, axis=1 if axis == 2 else 2))  # each example's last axis
 
 
@@ -63,7 +99,7 @@ def test_chunks_with_host_sorts_in_flight_finish(workers):
     """As many computations in flight as the CPU pool has threads (2 cores), or more, each with host sorts: all finish, in order."""
     import threading
 
-    sort_rows = jax.jit(lambda k: jax.lax.map(_backend.sort_keys, k) + jnp.uint32(1))
+    sort_rows = jax.jit(lambda k: jax.lax.map(_backend.sort_keys_host, k) + jnp.uint32(1))
     keys = [np.random.default_rng(k).integers(0, 2**31, (3, 50_000), dtype=np.uint32) for k in range(6)]
     done = {}
     thread = threading.Thread(target=lambda: done.setdefault("got", _backend.run_chunks(lambda k: sort_rows(keys[k]), 6, workers)), daemon=True)

@@ -8,7 +8,7 @@ import pytest
 
 from helpers import dense_image, dense_numpy
 from raem_jax import Camera, Gaussians, look_at, stack_cameras
-from raem_jax._backend import sort_keys
+from raem_jax._backend import sort_keys_host, sort_keys_plain
 from raem_jax.rendering import (
     ALPHA_MIN,
     RenderOutput,
@@ -248,9 +248,10 @@ def test_vmap_over_cameras_equals_loop(tile_capacity):
         assert int(batched.overflow[i]) == int(one.overflow)
 
 
+@pytest.mark.parametrize("sort_keys", [sort_keys_host, sort_keys_plain], ids=["host", "plain"])
 @pytest.mark.parametrize("n", [1, 7, 4096, 70_001])
-def test_sort_keys_equals_numpy_under_jit_and_vmap(n):
-    """The renderer's sort (a NumPy callback on the CPU backend) sorts like np.sort, sentinels included."""
+def test_sort_keys_equals_numpy_under_jit_and_vmap(n, sort_keys):
+    """The renderer's sorts (a NumPy callback on the CPU backend, or XLA's) sort like np.sort, sentinels included."""
     rng = np.random.default_rng(n)
     keys = rng.integers(0, 2**32, (3, n), dtype=np.uint64).astype(np.uint32)
     keys[:, : n // 3] = 2**32 - 1  # the unused-slot sentinel
