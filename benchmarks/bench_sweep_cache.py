@@ -1,7 +1,7 @@
 """What the sweep's persistent compilation cache saves per run (issue 25).
 
     .venv/bin/python benchmarks/bench_sweep_cache.py [--config experiments/configs/cpu.toml]
-        [--iterations 10] [--policy fisherrf] [--out DIR]
+        [--iterations 10] [--policy fisherrf] [--sort host|plain] [--out DIR]
 
 Runs one run of ``--config`` three times through ``run_sweep`` (``--jobs 1``), each in a fresh
 spawn worker, so that nothing compiled stays in memory between them: without the cache
@@ -12,6 +12,9 @@ the saving is in seconds per run and does not depend on the iterations. Prints o
 the run's wall time, the cache's entries (and how many the run added) and size, and the saving
 against no cache; the three runs
 must give the same W2 (the cache reuses what the compiler made).
+
+``--sort plain`` runs the workers with ``RAEM_HOST_SORT=0``: on the CPU the host sort's callback
+keeps the large programs out of the cache, the plain sort does not (``raem_jax/_backend.py``).
 """
 
 from __future__ import annotations
@@ -35,8 +38,11 @@ def main() -> None:
     parser.add_argument("--config", default="experiments/configs/cpu.toml")
     parser.add_argument("--iterations", type=int, default=10)
     parser.add_argument("--policy", default="fisherrf")
+    parser.add_argument("--sort", choices=("host", "plain"), default="host",
+                        help="the workers' sort on the CPU: the host-sort fast path (default) or the plain sort (RAEM_HOST_SORT=0)")
     parser.add_argument("--out", help="working folder (default: a temporary one)")
     args = parser.parse_args()
+    os.environ["RAEM_HOST_SORT"] = "1" if args.sort == "host" else "0"  # read by the spawn workers at import
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_sweep_cache_"))
     root.mkdir(parents=True, exist_ok=True)
     sweep = root / "one.toml"
@@ -44,7 +50,7 @@ def main() -> None:
                      f'[grid]\n"policy.name" = ["{args.policy}"]\n')  # fmt: skip
     cache = root / "cache"
     print(f"machine: {machine()}; load average before: {os.getloadavg()[0]:.2f}")
-    print(f"one run of {args.config} with {args.iterations} mapping iterations per view, policy {args.policy}")
+    print(f"one run of {args.config} with {args.iterations} mapping iterations per view, policy {args.policy}, {args.sort} sort")
     print(f"{'mode':<12} {'run wall [s]':>12} {'W2 mean':>9} {'entries':>8} {'new':>5} {'cache [MB]':>10} {'saved [s]':>10}")
     base, before = None, 0
     w2 = set()

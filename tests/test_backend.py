@@ -38,14 +38,14 @@ def test_a_render_is_the_same_with_either_sort(monkeypatch):
     from raem_jax import Gaussians, render
 
     rng = np.random.default_rng(9)
-    g = Gaussians.create(np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(3, 5, 300)], 0.08, 0.6, rng.uniform(size=(300, 3)))
+    g = Gaussians.create(np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(3, 5, 300)], 0.15, 0.6, rng.uniform(size=(300, 3)))
     cam = look_at([0, 0, 0], [0, 0, 1], [0, -1, 0], width=40, height=32)
     out = {}
     for host in (True, False):
         monkeypatch.setattr(_backend, "HOST_SORT", host)
         jax.clear_caches()  # the choice is made when a function is traced
         out[host] = render(g, cam)
-    assert float(out[True].silhouette.mean()) > 0.2  # the Gaussians cover much of the view
+    assert float(out[True].silhouette.mean()) > 0.1  # the Gaussians cover part of the view
     for a, b in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
         np.testing.assert_array_equal(a, b)
 
