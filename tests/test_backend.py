@@ -41,7 +41,7 @@ def test_a_render_is_the_same_with_either_sort(monkeypatch):
     g = Gaussians.create(np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(3, 5, 300)], 0.15, 0.6, rng.uniform(size=(300, 3)))
     cam = look_at([0, 0, 0], [0, 0, 1], [0, -1, 0], width=40, height=32)
     out = {}
-    for host in (True, False):
+    for host in (not _backend.HOST_SORT, _backend.HOST_SORT):  # the process's own setting traced last
         monkeypatch.setattr(_backend, "HOST_SORT", host)
         jax.clear_caches()  # the choice is made when a function is traced
         out[host] = render(g, cam)

@@ -11,7 +11,7 @@
    them where the capped render's truncated 16 x 16 list ends, so its image is that of the 16 x 16 tiles.
 
 The one sort primitive, :func:`raem_jax._backend.sort_keys`, is backend-specific (a host sort on
-CPU, ``jnp.sort`` elsewhere); :func:`depth_order` builds a stable depth argsort from it.
+CPU unless ``RAEM_HOST_SORT=0``, ``jnp.sort`` elsewhere); :func:`depth_order` builds a stable depth argsort from it.
 """
 
 from __future__ import annotations
