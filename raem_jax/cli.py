@@ -483,7 +483,8 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
     sweep.add_argument("--force", action="store_true", help="start afresh a run directory that holds a run of another config")
     sweep.add_argument("--no-compile-cache", action="store_true",
-                       help="compile every run afresh (default: the runs share JAX's persistent compilation cache in DIR/.jax_cache)")
+                       help="compile every run afresh (default: the runs share JAX's persistent compilation cache in "
+                            "DIR/.jax_cache, or in JAX_COMPILATION_CACHE_DIR where set)")
     sweep.set_defaults(func=_sweep)
 
     report = sub.add_parser("report", help="Tables I and II with confidence intervals, and plots, from sweep or run directories",

@@ -464,16 +464,18 @@ class Oracle(Policy):
     """The headroom diagnostic, never a method: the candidate whose capture and fit give the lowest true W2.
 
     It tries ``subset`` candidates of the step: the picks of the policies it :attr:`uses`
-    (FisherRF's and RaEM-FisherRF's, configured as the run configures them, :class:`GroundTruth`),
-    then candidates drawn uniformly without replacement with ``key``, each captured and fitted on a
-    copy of the map. Its score is ``-W2`` on that subset and ``-inf`` elsewhere, so :func:`select`
+    (FisherRF's, RaEM-FisherRF's and ``risk_eig``'s, configured as the run configures them,
+    :class:`GroundTruth`), then candidates drawn uniformly without replacement with ``key``, each
+    captured and fitted on a copy of the map. Its score is ``-W2`` on that subset and ``-inf`` elsewhere, so :func:`select`
     keeps the subset's lowest W2. It bounds what a policy can gain from the step's candidates; it
     is reported apart from the policies.
     """
 
     name = "oracle"
     stage1 = "fisherrf"
-    uses = ("fisherrf", "raem_fisherrf")
+    #: The methods whose picks it always tries: the paper's pair and this project's ``risk_eig``, so
+    #: that each of their stage-2 gains is bounded by the oracle's, step by step.
+    uses = ("fisherrf", "raem_fisherrf", "risk_eig")
     #: A diagnostic with access to the ground truth, not a policy a robot could run.
     diagnostic = True
     subset: int = ORACLE_SUBSET

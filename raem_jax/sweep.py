@@ -46,8 +46,10 @@ deterministic on the CPU, so both backends give bitwise the same metrics.
 
 The runs of a sweep share their array shapes, so they share compiled code: the sweep's own workers
 (the local pool's processes, Ray's tasks) keep JAX's persistent compilation cache in
-``out_dir/.jax_cache`` (``compile_cache``; off with ``False``), so that a run compiles only what no
-earlier run of the sweep, or of an earlier sweep into the same folder, has compiled. A cached
+``out_dir/.jax_cache`` (``compile_cache``; off with ``False``), or in the caller's own cache folder
+where it has set one (``JAX_COMPILATION_CACHE_DIR`` or ``jax_compilation_cache_dir``), so that a run
+compiles only what no earlier run of the sweep, or of an earlier sweep into the same folder, has
+compiled. A cached
 executable is the one the compiler made, so the metrics stay bitwise the same.
 """
 
@@ -287,6 +289,24 @@ def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
             "traceback": traceback.format_exc(),
             "wall_s": time.perf_counter() - t0,
         }
+
+
+def _cache_folder(compile_cache: bool | str | os.PathLike, out_dir, configured: str | None) -> Path:
+    """The folder of a sweep's compilation cache for ``compile_cache`` (True or a folder).
+
+    True: ``configured`` (the caller's own cache folder, or None) if given, else
+    ``out_dir/.jax_cache``; a folder: that folder.
+    """
+    if compile_cache is True:
+        return Path(configured) if configured else Path(out_dir) / COMPILE_CACHE_DIR
+    return Path(compile_cache)
+
+
+def _configured_cache() -> str | None:
+    """This process's own JAX compilation cache folder: its config's if JAX is loaded, else the environment's."""
+    if "jax" in sys.modules:
+        return sys.modules["jax"].config.jax_compilation_cache_dir or None
+    return os.environ.get("JAX_COMPILATION_CACHE_DIR") or None
 
 
 def _use_compile_cache(folder: str) -> None:
@@ -530,7 +550,8 @@ def run_sweep(
       (``local`` only; e.g. to keep compiled workers warm across sweeps). Its processes keep their
       own compilation settings: ``compile_cache`` applies to the sweep's own workers.
     - ``compile_cache``: where the sweep's workers keep JAX's persistent compilation cache: True
-      (the default) ``out_dir/.jax_cache``, a folder, or False (off).
+      (the default) the caller's own cache folder if it has set one, else ``out_dir/.jax_cache``
+      (:func:`_cache_folder`); a folder; or False (off).
     - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
 
     **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
@@ -561,7 +582,7 @@ def run_sweep(
         x64 = bool(sys.modules["jax"].config.jax_enable_x64)
     cache = None
     if compile_cache is not False and executor is None:
-        cache = str((out / COMPILE_CACHE_DIR if compile_cache is True else Path(compile_cache)).resolve())
+        cache = str(_cache_folder(compile_cache, out, _configured_cache()).resolve())
     be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
     _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
     plan.write_summary()

@@ -179,7 +179,8 @@ def test_oracle_keeps_the_lowest_true_w2_of_its_subset(setup):
         asked.append(list(idx))
         return w2[list(idx)]
 
-    own = {policies.select(p, g, path, cands, state, None, config=CONFIG).index for p in ("fisherrf", "raem_fisherrf")}
+    assert Oracle.uses == ("fisherrf", "raem_fisherrf", "risk_eig")  # the methods the ceiling bounds
+    own = {policies.select(p, g, path, cands, state, None, config=CONFIG).index for p in Oracle.uses}
     st = state._replace(ground_truth=policies.GroundTruth(path, true_w2))
     for subset in (1, 2, 3, 10):
         asked.clear()

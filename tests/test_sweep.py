@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from raem_jax import cli
+from raem_jax import sweep as sweep_mod
 from raem_jax.experiment import dump_experiment_config, load_experiment_config, run_experiment, stage1_key, stage1_policy
 from raem_jax.sweep import SweepError, load_sweep, run_sweep
 
@@ -300,14 +301,35 @@ def _same_run(rows, ref_rows, out, ref_out):
     assert _strip(_steps(out / a)) == _strip(_steps(ref_out / a))
 
 
+@pytest.mark.parametrize("given, configured, want", [
+    (True, None, "out/.jax_cache"), (True, "/mine", "/mine"), ("/given", "/mine", "/given"), ("/given", None, "/given"),
+])
+def test_the_sweeps_cache_folder(given, configured, want):
+    """The default: the caller's own cache folder where it set one, else ``out/.jax_cache``; a given folder wins."""
+    assert sweep_mod._cache_folder(given, Path("out"), configured) == Path(want)
+
+
+def test_the_sweep_takes_this_processs_cache_folder():
+    """Where this process has set JAX's cache folder (the suite does, ``conftest.py``), a sweep's default is that folder."""
+    import jax
+
+    was = jax.config.jax_compilation_cache_dir
+    assert was and sweep_mod._configured_cache() == was == os.environ["JAX_COMPILATION_CACHE_DIR"]
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert sweep_mod._configured_cache() is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", was)
+
+
 def test_process_pool_gives_the_in_process_metrics(one_run, tmp_path):
-    """The spawn pool gives this process's metrics; it keeps its compiled code in ``out/.jax_cache``,
+    """The spawn pool gives this process's metrics; it keeps its compiled code in the given folder,
     and a fresh pool given that warm cache gives the same metrics again (what it saves:
     ``benchmarks/bench_sweep_cache.py``)."""
     path, here, ref = one_run
-    rows = run_sweep(path, tmp_path / "pool", backend="local", jobs=1)  # its own spawn pool
+    cache = tmp_path / "cold"
+    rows = run_sweep(path, tmp_path / "pool", backend="local", jobs=1, compile_cache=cache)  # its own spawn pool
     _same_run(rows, ref, tmp_path / "pool", here)
-    cache = tmp_path / "pool" / ".jax_cache"
     entries = set(os.listdir(cache))
     assert entries and all(e.endswith("-cache") for e in entries), entries
     rows = run_sweep(path, tmp_path / "warm", backend="local", jobs=1, compile_cache=cache)
