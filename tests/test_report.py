@@ -370,3 +370,25 @@ def test_wall_table_means_per_phase(tmp_path):
 def test_cli_report_scale_needs_out(results, capsys):
     assert cli.main(["report", str(results), "--scale"]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_views_plot_has_one_legend_for_every_column(tmp_path, monkeypatch):
+    """A column missing from the first panel (random on the second scene only) is still in the legend."""
+    from types import SimpleNamespace
+
+    from raem_jax.report import plots
+
+    figs = []
+    monkeypatch.setattr(plots, "_save", lambda plt, fig, path: figs.append(fig))
+
+    def run(scene, column):
+        return SimpleNamespace(scene=scene, column=column, metrics=SimpleNamespace(w2_mean_per_step=[0.3, 0.2, 0.1], views=3))
+
+    runs = [run("a", "fisherrf"), run("b", "fisherrf"), run("b", "random")]
+    plots.plot_views(tmp_path / "v.png", runs, ["a", "b"], ["fisherrf", "random", "oracle"])
+    (fig,) = figs
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["fisherrf", "random"]
+    assert all(ax.get_legend() is None for ax in fig.axes)
+    lines = {line.get_label(): line for ax in fig.axes for line in ax.get_lines()}
+    np.testing.assert_array_equal(lines["random"].get_xdata(), [1, 2, 3])  # views after each step

@@ -30,10 +30,20 @@ def _save(plt, fig, path: Path) -> None:
 def _grid(plt, n, w=4.2, h=3.2):
     cols = min(n, 3)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(w * cols, h * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(w * cols, h * rows), squeeze=False, layout="constrained")
     for ax in axes.flat[n:]:
         ax.set_visible(False)
     return fig, list(axes.flat[:n])
+
+
+def _legend(fig, axes) -> None:
+    """One legend for the figure, below the panels: every line's label once, in the order drawn."""
+    seen = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(label, handle)
+    if seen:
+        fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncol=min(len(seen), 5), fontsize=7)
 
 
 def plot_points(path: Path, runs, scenes, columns, title: str) -> None:
@@ -97,8 +107,7 @@ def plot_views(path: Path, runs, scenes, columns) -> None:
         ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel("views")
         ax.set_ylabel("W2 mean [m]")
-    if axes:
-        axes[0].legend(fontsize=6)
+    _legend(fig, axes)
     _save(plt, fig, path)
 
 
@@ -114,6 +123,5 @@ def plot_scale_views(path: Path, rows) -> None:
         ax.set_title(f"{res[0]} x {res[1]}", fontsize=9)
         ax.set_xlabel("step (0: initial view)")
         ax.set_ylabel("W2 mean [m]")
-    if axes:
-        axes[0].legend(fontsize=6)
+    _legend(fig, axes)
     _save(plt, fig, path)
