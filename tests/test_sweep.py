@@ -158,6 +158,12 @@ def test_shipped_sweeps_expand():
     core = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128_core.toml")  # its first part: the same names and configs
     full = {r.name: dump_experiment_config(r.config) for r in t128.runs}
     assert len(core.runs) == 24 and all(dump_experiment_config(r.config) == full.get(r.name) for r in core.runs)
+    part = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128_ablations.toml")  # its second part
+    assert len(part.runs) == 24 and all(dump_experiment_config(r.config) == full.get(r.name) for r in part.runs)
+    assert not {r.name for r in part.runs} & {r.name for r in core.runs}
+    close = load_sweep(ROOT / "experiments" / "sweeps" / "monastery_close.toml")  # loads without the mesh: a run reads it
+    assert [r.config.policy.name for r in close.runs] == ["fisherrf", "raem_fisherrf", "risk_eig"]
+    assert len({stage1_key(r.config) for r in close.runs}) == 1 and Path(close.runs[0].config.scene.path).name == "monastery_path_close.csv"
     for f, width, n in (("scale_64.toml", 64, 6), ("paper_subset.toml", 256, 12), ("table2_128.toml", 128, 99)):
         runs = load_sweep(ROOT / "experiments" / "sweeps" / f).runs
         assert len(runs) == n and {r.config.capture.width for r in runs} == {width}
