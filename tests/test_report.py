@@ -231,7 +231,7 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     root = tmp_path / "s2"
     # (scene, seed) -> W2 after stage 1 (shared), final per column
     s1 = {("a", 0): 0.30, ("a", 1): 0.20}
-    final = {"fisherrf": [0.28, 0.21], "raem_fisherrf": [0.25, 0.18], "oracle": [0.20, 0.15]}
+    final = {"fisherrf": [0.28, 0.21], "raem_fisherrf": [0.25, 0.18], "oracle": [0.20, 0.15], "risk_eig": [0.22, 0.19]}
     for col, values in final.items():
         for ((scene, seed), first), v in zip(s1.items(), values):
             d = _run(root, scene, col, seed, v)
@@ -255,7 +255,10 @@ def test_stage2_table_gains_fallbacks_and_the_oracle_share(tmp_path):
     assert against["diff"] == pytest.approx(d.mean()) and against["wins"] == 2 and against["n"] == 2
     assert against["diff_ci"] == pytest.approx(T975[1] * d.std(ddof=1) / math.sqrt(2))
     assert rows["raem_fisherrf b1=0.2"]["against"]["fisherrf"]["diff"] == pytest.approx(((0.28 - 0.25) + (0.21 - 0.18)) / 2)
-    assert set(rows["fisherrf"]["against"]) == {"raem_fisherrf b1=0.2"}  # never against itself
+    assert set(rows["fisherrf"]["against"]) == {"raem_fisherrf b1=0.2", "risk_eig"}  # never against itself; random did not run
+    assert set(rows["oracle"]["against"]) == {"fisherrf", "raem_fisherrf b1=0.2", "risk_eig"}
+    assert rows["oracle"]["against"]["risk_eig"]["diff"] == pytest.approx(((0.22 - 0.20) + (0.19 - 0.15)) / 2)
+    assert rows["risk_eig"]["against"]["raem_fisherrf b1=0.2"]["wins"] == 1  # 0.22 < 0.25, 0.19 > 0.18
     assert rows["fisherrf"]["by_scene"]["a"]["mean"] == pytest.approx((0.28 + 0.21) / 2)
     assert rows["fisherrf"]["coverage"]["n"] == 0  # _run writes no coverage
     # _run's waypoints: d_hat 0.6, 0.45, 0.2 (the last critical), W2 equal at each: both classes hold the run's W2

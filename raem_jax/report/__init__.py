@@ -28,8 +28,8 @@ scenes (``overall``: every scene and seed):
 - Stage 2 (:func:`stage2_table`): per column, the W2 after stage 1 and at the end, the stage-2
   gain (their difference), the fallbacks (empty and unseen masks), and the share of the oracle
   ceiling's gain, ``sum(gain) / sum(oracle gain)`` over the scene-seeds where the oracle ran; the
-  oracle (a diagnostic) is listed apart, last; each column's final W2 paired against FisherRF's
-  and RaEM-FisherRF's, and per scene.
+  oracle (a diagnostic) is listed apart, last; each column's final W2 paired against FisherRF's,
+  RaEM-FisherRF's, random's and ``risk_eig``'s (those that ran), and per scene.
 - The scale study (:func:`scale_table`, ``raem report --scale``): FisherRF and RaEM-FisherRF on the
   scene-seeds they share at every view resolution, with the mask sizes and the share of
   candidates that see the mask.

@@ -36,8 +36,9 @@ TABLE2_REFERENCE = f"raem_fisherrf b1={BETA1:g}"
 METRICS = ("w2_mean", "w2_joint")
 #: A waypoint is critical when its true clearance d_hat_k is at most this (m): the stage-2 table's waypoint classes.
 CRITICAL_CLEARANCE = 0.3
-#: The stage-2 table's paired baselines: every column's final W2 against FisherRF's and RaEM-FisherRF's.
-STAGE2_BASELINES = ("fisherrf", "raem_fisherrf")
+#: The stage-2 table's paired baselines: every column's final W2 against the paper's pair, random and
+#: this project's ``risk_eig`` (those that ran).
+STAGE2_BASELINES = ("fisherrf", "raem_fisherrf", "random", "risk_eig")
 ABSENT = "–"
 
 

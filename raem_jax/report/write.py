@@ -130,7 +130,7 @@ def _stage2_md(rows) -> str:
 
 
 def _against_md(rows) -> str:
-    """Each column's final W2 paired against FisherRF's and RaEM-FisherRF's (same scene and seed)."""
+    """Each column's final W2 paired against each of the baselines that ran (same scene and seed)."""
     lines = [
         "| column | against | reduction | paired Δ (baseline − column) [95 % CI] | p | column lower |",
         "|---|---|---|---|---|---|",
@@ -139,7 +139,7 @@ def _against_md(rows) -> str:
         for base, p in r["against"].items():
             red, diff, pv, wins = _paired_cells(p)
             lines.append(f"| {r['column']} | {base} | {red} | {diff} | {pv} | {wins} |")
-    return "\n".join(lines) if len(lines) > 2 else "No column shares scene-seeds with FisherRF or RaEM-FisherRF."
+    return "\n".join(lines) if len(lines) > 2 else "No column shares scene-seeds with a baseline (FisherRF, RaEM-FisherRF, random, risk_eig)."
 
 
 def _classes_md(rows) -> str:
@@ -319,7 +319,7 @@ def _markdown(dirs, runs, ok, notes, scenes, tables: dict, plots) -> list[str]:
         "",
         _stage2_md(tables["stage2"]),
         "",
-        "Each column's final W2 paired against FisherRF's and RaEM-FisherRF's on the same scene and seed (one shared "
+        "Each column's final W2 paired against FisherRF's, RaEM-FisherRF's, random's and risk_eig's (those that ran) on the same scene and seed (one shared "
         "stage 1); Δ = baseline − column (positive: the column lower), every scene pooled:",
         "",
         _against_md(tables["stage2"]),
