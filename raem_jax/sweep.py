@@ -303,10 +303,10 @@ def _cache_folder(compile_cache: bool | str | os.PathLike, out_dir, configured: 
 
 
 def _configured_cache() -> str | None:
-    """This process's own JAX compilation cache folder: its config's if JAX is loaded, else the environment's."""
-    if "jax" in sys.modules:
-        return sys.modules["jax"].config.jax_compilation_cache_dir or None
-    return os.environ.get("JAX_COMPILATION_CACHE_DIR") or None
+    """This process's own JAX compilation cache folder (its config, which reads ``JAX_COMPILATION_CACHE_DIR``), or None."""
+    import jax
+
+    return jax.config.jax_compilation_cache_dir or None
 
 
 def _use_compile_cache(folder: str) -> None:

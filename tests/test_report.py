@@ -395,3 +395,22 @@ def test_views_plot_has_one_legend_for_every_column(tmp_path, monkeypatch):
     assert all(ax.get_legend() is None for ax in fig.axes)
     lines = {line.get_label(): line for ax in fig.axes for line in ax.get_lines()}
     np.testing.assert_array_equal(lines["random"].get_xdata(), [1, 2, 3])  # views after each step
+
+
+def test_scale_views_plot_keeps_one_color_per_column(tmp_path, monkeypatch):
+    """A column has the same color in every resolution's panel, so the one legend reads right for all."""
+    from raem_jax.report import plots
+
+    figs = []
+    monkeypatch.setattr(plots, "_save", lambda plt, fig, path: figs.append(fig))
+    rows = [{"resolution": (64, 64), "column": "fisherrf", "per_view": [0.3, 0.2]},
+            {"resolution": (64, 64), "column": "raem", "per_view": [0.3, 0.1]},
+            {"resolution": (128, 128), "column": "raem", "per_view": [0.2, 0.1]}]  # raem first in this panel
+    plots.plot_scale_views(tmp_path / "s.png", rows)
+    (fig,) = figs
+    colors = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            colors.setdefault(line.get_label(), set()).add(line.get_color())
+    assert colors == {"fisherrf": {"C0"}, "raem": {"C1"}}
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["fisherrf", "raem"]

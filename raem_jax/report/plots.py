@@ -115,11 +115,12 @@ def plot_scale_views(path: Path, rows) -> None:
     """The scale study's mean W2 after each step, one panel per resolution, a line per column."""
     plt = _plt()
     resolutions = sorted({r["resolution"] for r in rows})
+    color = {c: f"C{i % 10}" for i, c in enumerate(dict.fromkeys(r["column"] for r in rows))}  # one per column, every panel
     fig, axes = _grid(plt, len(resolutions))
     for ax, res in zip(axes, resolutions):
-        for i, r in enumerate(x for x in rows if x["resolution"] == res):
+        for r in (x for x in rows if x["resolution"] == res):
             if r["per_view"]:
-                ax.plot(range(len(r["per_view"])), r["per_view"], "o-", ms=3, color=f"C{i % 10}", label=r["column"])
+                ax.plot(range(len(r["per_view"])), r["per_view"], "o-", ms=3, color=color[r["column"]], label=r["column"])
         ax.set_title(f"{res[0]} x {res[1]}", fontsize=9)
         ax.set_xlabel("step (0: initial view)")
         ax.set_ylabel("W2 mean [m]")
