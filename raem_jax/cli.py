@@ -7,7 +7,7 @@
   on the default scene for FisherRF and RaEM-FisherRF, sharing one stage 1, then the W2 table of
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
   a few dozen hand-placed Gaussians (no rendering, no fitting).
-- ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N]`` runs a sweep file
+- ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N] [--stage1-from DIR]`` runs a sweep file
   (:mod:`raem_jax.sweep`); ``raem report DIR ... [--out DIR]`` writes its tables and plots
   (:mod:`raem_jax.report`).
 - ``raem view RUN_DIR [OTHER_RUN_DIR] [--port N] [--host H]`` shows a finished run, or two sharing
@@ -344,7 +344,7 @@ def _sweep(args: argparse.Namespace) -> int:
     bar = Progress(label=f"raem sweep {out}", unit="run")
     try:
         rows = run_sweep(sweep, out, backend=args.backend, jobs=args.jobs, address=args.address, force=args.force,
-                         compile_cache=not args.no_compile_cache, progress=bar)
+                         compile_cache=not args.no_compile_cache, stage1_from=args.stage1_from, progress=bar)
     finally:
         bar.close()
     width = max(len(r["run"]) for r in rows)
@@ -485,6 +485,9 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("--no-compile-cache", action="store_true",
                        help="compile every run afresh (default: the runs share JAX's persistent compilation cache in "
                             "DIR/.jax_cache, or in JAX_COMPILATION_CACHE_DIR where set)")
+    sweep.add_argument("--stage1-from", action="append", default=[], metavar="DIR",
+                       help="another sweep's output folder (repeatable): a stage-1 group with no stage 1 in --out "
+                       "starts from a finished one there (same scene, capture, protocol, mapping, seed, stage-1 policy)")
     sweep.set_defaults(func=_sweep)
 
     report = sub.add_parser("report", help="Tables I and II with confidence intervals, and plots, from sweep or run directories",

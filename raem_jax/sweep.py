@@ -33,7 +33,9 @@ before any run starts. A run's name lists its values, e.g. ``scene=office,policy
   :func:`~raem_jax.experiment.run_experiment` guarantees equals running it again. Groups run in
   parallel, the runs of a group in parallel once the first has finished (and before the first
   runs of later groups, so that a sweep stopped part way holds whole groups); when the first
-  fails before finishing stage 1, the others run stage 1 themselves;
+  fails before finishing stage 1, the others run stage 1 themselves; a group with no stage 1 in
+  ``out_dir`` starts from a finished one in another sweep's folder where one is named
+  (``stage1_from``: the same scene-seeds of another table share their stage 1);
 - a run that fails is recorded (its error in the summary, its traceback in
   ``out_dir/errors/<run>.txt``) and the sweep goes on;
 - the summary, ``out_dir/sweep.json`` and ``out_dir/sweep.csv`` (one row per run: status, W2
@@ -498,9 +500,17 @@ def _has_stage1(run_dir: Path, config: ExperimentConfig, config_text: str) -> bo
 
     upgrade_record(run_dir, config)
     try:
-        if (run_dir / rundir.CONFIG_FILE).read_text() != config_text or not rundir.state_path(run_dir, None).is_file():
-            return False
-        return rundir.finished_steps(run_dir) >= config.protocol.stage1_views + 1
+        return (run_dir / rundir.CONFIG_FILE).read_text() == config_text and _stage1_done(run_dir, config)
+    except OSError:
+        return False
+
+
+def _stage1_done(run_dir: Path, config: ExperimentConfig) -> bool:
+    """Whether the run in ``run_dir`` (of ``config``) has saved its stage-1 state and finished its steps."""
+    from .experiment import rundir
+
+    try:
+        return rundir.state_path(run_dir, None).is_file() and rundir.finished_steps(run_dir) >= config.protocol.stage1_views + 1
     except (OSError, ValueError):
         return False
 
@@ -532,6 +542,7 @@ def run_sweep(
     force: bool = False,
     executor: concurrent.futures.Executor | None = None,
     compile_cache: bool | str | os.PathLike = True,
+    stage1_from: str | os.PathLike | Sequence[str | os.PathLike] = (),
     progress: Callable[..., None] | None = None,
 ) -> list[dict]:
     """Run every run of ``sweep`` into ``out_dir/<run name>/``, skipping finished runs.
@@ -552,12 +563,16 @@ def run_sweep(
     - ``compile_cache``: where the sweep's workers keep JAX's persistent compilation cache: True
       (the default) the caller's own cache folder if it has set one, else ``out_dir/.jax_cache``
       (:func:`_cache_folder`); a folder; or False (off).
+    - ``stage1_from``: other sweeps' output folders (one or several) to take a finished stage 1
+      from, for a group that has none in ``out_dir``: any run directory there whose recorded
+      config has the group's :func:`~raem_jax.experiment.stage1_key` and whose stage 1 is done.
     - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
 
     **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
     ``skipped`` = finished earlier, ``failed``), ``scene``, ``policy``, ``seed``, ``w2_mean``,
     ``w2_joint``, ``wall_s``, ``mask_empty_steps``, ``stage2_steps``, ``stage1_from`` (the run
-    whose stage 1 it started from), ``error``. Raises :class:`SweepError` for bad arguments,
+    whose stage 1 it started from: a run name of this sweep, or the path of another sweep's
+    run), ``error``. Raises :class:`SweepError` for bad arguments,
     before any run.
     """
     sweep = _checked(sweep, backend, jobs, address, executor)
@@ -570,8 +585,9 @@ def run_sweep(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise SweepError(f"output {out} exists and is not a directory")
+    sources = _stage1_folders(stage1_from, out)
     progress = progress or (lambda done, total, phase: None)
-    plan = _Plan(sweep, out)
+    plan = _Plan(sweep, out, sources)
     total, done = len(sweep.runs), plan.finished_earlier
     plan.write_summary()
     progress(done, total, f"{total} runs, {done} finished earlier, {len(plan.groups)} stage-1 groups ({backend}, {jobs} at once)")
@@ -587,6 +603,35 @@ def run_sweep(
     _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
     plan.write_summary()
     return plan.ordered_rows()
+
+
+def _stage1_folders(stage1_from, out: Path) -> list[Path]:
+    """The other sweeps' folders that ``stage1_from`` names, checked to be existing folders other than ``out``."""
+    folders = [stage1_from] if isinstance(stage1_from, (str, os.PathLike)) else list(stage1_from)
+    checked = []
+    for f in map(Path, folders):
+        if not f.is_dir():
+            raise SweepError(f"stage1_from {f}: not a folder")
+        if f.resolve() == out.resolve():
+            raise SweepError(f"stage1_from {f}: this sweep's own output folder (its stage 1 is shared anyway)")
+        checked.append(f.absolute())  # absolute: a task's source is ``out / source``
+    return checked
+
+
+def _foreign_stage1(folders: Sequence[Path]) -> dict[str, Path]:
+    """Run directories in ``folders`` with a finished stage 1, by their :func:`stage1_key` (the first found)."""
+    from .experiment import load_run_config, rundir
+
+    found: dict[str, Path] = {}
+    for folder in folders:
+        for run_dir in sorted(p for p in folder.iterdir() if (p / rundir.CONFIG_FILE).is_file()):
+            try:  # read as recorded: another sweep's files are not rewritten (upgrade_record)
+                config = load_run_config(run_dir / rundir.CONFIG_FILE)
+            except (OSError, ValueError):  # a record this code cannot read is no source
+                continue
+            if _stage1_done(run_dir, config):
+                found.setdefault(stage1_key(config), run_dir)
+    return found
 
 
 def _checked(sweep, backend: str, jobs, address, executor) -> Sweep:
@@ -609,7 +654,7 @@ def _checked(sweep, backend: str, jobs, address, executor) -> Sweep:
 class _Plan:
     """What a sweep has to do: each run's config text and summary row, the finished runs, the stage-1 groups."""
 
-    def __init__(self, sweep: Sweep, out: Path):
+    def __init__(self, sweep: Sweep, out: Path, stage1_folders: Sequence[Path] = ()):
         self.sweep, self.out, self.t0 = sweep, out, time.perf_counter()
         self.texts = {r.name: dump_experiment_config(r.config) for r in sweep.runs}
         self.rows = {
@@ -625,9 +670,13 @@ class _Plan:
         self.groups: dict[str, list[SweepRun]] = {}
         for r in sweep.runs:
             self.groups.setdefault(stage1_key(r.config), []).append(r)
-        self.source = {
+        # a source is a run name of this sweep, or another sweep's run directory (a Path)
+        self.source: dict[str, str | Path | None] = {
             key: next((m.name for m in members if self.has_stage1(m)), None) for key, members in self.groups.items()
         }
+        if stage1_folders and None in self.source.values():
+            foreign = _foreign_stage1(stage1_folders)
+            self.source = {key: src if src is not None else foreign.get(key) for key, src in self.source.items()}
 
     @property
     def finished_earlier(self) -> int:
@@ -663,11 +712,12 @@ def _schedule(plan: _Plan, be, jobs: int, force: bool, settings: dict, progress)
     out, rows, texts = plan.out, plan.rows, plan.texts
     total, done = len(plan.sweep.runs), plan.finished_earlier
 
-    def task(run: SweepRun, stage1_from: str | None) -> dict:
+    def task(run: SweepRun, stage1_from: str | Path | None) -> dict:
         return {"name": run.name, "config": texts[run.name], "out": str(out / run.name),
                 "stage1_from": str(out / stage1_from) if stage1_from else None, "force": force, **settings}  # fmt: skip
 
-    ready: list[tuple[SweepRun, str | None]] = []  # (run, stage-1 source run name)
+    # (run, stage-1 source: a run name, or another sweep's run directory, which `out /` leaves as it is)
+    ready: list[tuple[SweepRun, str | Path | None]] = []
     waiting: dict[str, list[SweepRun]] = {}  # a running leader's name -> its group's other runs
     for key, members in plan.groups.items():
         members = plan.pending(members)
@@ -684,7 +734,7 @@ def _schedule(plan: _Plan, be, jobs: int, force: bool, settings: dict, progress)
         while ready or running:
             while ready and len(running) < jobs:
                 run, src = ready.pop(0)
-                rows[run.name].update(status="running", stage1_from=src)
+                rows[run.name].update(status="running", stage1_from=str(src) if src else None)
                 running[be.submit(task(run, src))] = run
             for handle in be.wait(list(running)):
                 run = running.pop(handle)

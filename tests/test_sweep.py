@@ -161,6 +161,12 @@ def test_shipped_sweeps_expand():
     part = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128_ablations.toml")  # its second part
     assert len(part.runs) == 24 and all(dump_experiment_config(r.config) == full.get(r.name) for r in part.runs)
     assert not {r.name for r in part.runs} & {r.name for r in core.runs}
+    rest = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128_seeds12.toml")  # its third part: seeds 1 and 2
+    assert len(rest.runs) == 96 and all(dump_experiment_config(r.config) == full.get(r.name) for r in rest.runs)
+    assert {r.config.seed for r in rest.runs} == {1, 2} and {r.config.policy.name for r in rest.runs} == {
+        "fisherrf", "raem_fisherrf", "risk_eig", "random", "ray_entropy", "raem_ray_entropy"}
+    t2_128 = load_sweep(ROOT / "experiments" / "sweeps" / "table2_128.toml")  # Table II starts from Table I's stage 1
+    assert {stage1_key(r.config) for r in t2_128.runs} <= {stage1_key(r.config) for r in rest.runs + core.runs}
     close = load_sweep(ROOT / "experiments" / "sweeps" / "monastery_close.toml")  # loads without the mesh: a run reads it
     assert [r.config.policy.name for r in close.runs] == ["fisherrf", "raem_fisherrf", "risk_eig"]
     assert len({stage1_key(r.config) for r in close.runs}) == 1 and Path(close.runs[0].config.scene.path).name == "monastery_path_close.csv"
@@ -202,10 +208,14 @@ def test_run_sweep_argument_errors(tmp_path):
     for kwargs, match in (({"backend": "slurm"}, "backend must be one of"), ({"jobs": 0}, "jobs must be a positive"),
                           ({"address": "x:1"}, "ray backend only"),
                           ({"compile_cache": path}, "is not a directory"),
-                          ({"compile_cache": tmp_path, "executor": concurrent.futures.ThreadPoolExecutor(1)}, "own workers")):
+                          ({"compile_cache": tmp_path, "executor": concurrent.futures.ThreadPoolExecutor(1)}, "own workers"),
+                          ({"stage1_from": tmp_path / "nowhere"}, "not a folder"), ({"stage1_from": [path]}, "not a folder")):
         with pytest.raises(SweepError, match=match):
             run_sweep(path, tmp_path / "out", **kwargs)
     assert not (tmp_path / "out").exists()
+    (tmp_path / "out").mkdir()
+    with pytest.raises(SweepError, match="own output folder"):
+        run_sweep(path, tmp_path / "out", stage1_from=tmp_path / "out")
 
 
 # ------------------------------------------------------------------------------------ local runs
@@ -257,6 +267,27 @@ def test_rerun_skips_finished_runs(two_runs, pool):
     assert [r["status"] for r in again] == ["skipped", "skipped"]
     assert [r["w2_mean"] for r in again] == [r["w2_mean"] for r in rows]
     assert {r["run"]: (out / r["run"] / "metrics.json").stat().st_mtime_ns for r in rows} == before
+
+
+def test_a_sweep_starts_from_another_sweeps_stage1(two_runs, pool, tmp_path):
+    """``stage1_from``: a group with no stage 1 of its own starts from the other folder's, as if it had run it."""
+    _, out, _, _ = two_runs
+    source = out / "policy=fisherrf"
+    recorded = (source / "config.toml").stat().st_mtime_ns
+    path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["uniform_radius"]\n')
+    rows = run_sweep(path, tmp_path / "other", executor=pool, stage1_from=[tmp_path, out])
+    assert [(r["status"], r["stage1_from"]) for r in rows] == [("ok", str(source.absolute()))]
+    run_dir = tmp_path / "other" / "policy=uniform_radius"
+    assert _steps(run_dir)[0]["reused_from"] == str(source.absolute())
+    # the same run with its own stage 1
+    config = load_sweep(path).run("policy=uniform_radius").config
+    run_experiment(config, tmp_path / "alone")
+    assert _strip(_metrics(run_dir)) == _strip(_metrics(tmp_path / "alone"))
+    assert (source / "config.toml").stat().st_mtime_ns == recorded  # the other sweep's files untouched
+    # no source of that stage 1 there: the group runs its own
+    other = _write(tmp_path / "sw2", 'base = "micro.toml"\n[set]\nseed = 1\n[grid]\n"policy.name" = ["uniform_radius"]\n')
+    rows = run_sweep(other, tmp_path / "seed1", executor=pool, stage1_from=out)
+    assert [(r["status"], r["stage1_from"]) for r in rows] == [("ok", None)]
 
 
 def test_cli_sweep_on_a_finished_sweep(two_runs, capsys):
@@ -372,7 +403,8 @@ def test_cli_sweep_help_and_errors(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("raem: error:") and "unknown key 'nmae'" in err[0]
     good = _write(tmp_path / "sw", TWO_RUNS, name="good.toml")
-    for argv, match in ((["--jobs", "0"], "--jobs"), (["--address", "x:1"], "--backend ray only")):
+    for argv, match in ((["--jobs", "0"], "--jobs"), (["--address", "x:1"], "--backend ray only"),
+                        (["--stage1-from", str(tmp_path / "nowhere")], "--stage1-from")):
         assert cli.main(["sweep", str(good), "--out", str(tmp_path / "out"), *argv]) == 2
         assert match in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
