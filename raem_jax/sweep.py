@@ -590,7 +590,8 @@ def run_sweep(
     plan = _Plan(sweep, out, sources)
     total, done = len(sweep.runs), plan.finished_earlier
     plan.write_summary()
-    progress(done, total, f"{total} runs, {done} finished earlier, {len(plan.groups)} stage-1 groups ({backend}, {jobs} at once)")
+    foreign = f", {plan.foreign_sources} from {'another folder' if len(sources) == 1 else 'other folders'}" if sources else ""
+    progress(done, total, f"{total} runs, {done} finished earlier, {len(plan.groups)} stage-1 groups{foreign} ({backend}, {jobs} at once)")
     if done == total:
         return plan.ordered_rows()
     x64 = None
@@ -677,6 +678,11 @@ class _Plan:
         if stage1_folders and None in self.source.values():
             foreign = _foreign_stage1(stage1_folders)
             self.source = {key: src if src is not None else foreign.get(key) for key, src in self.source.items()}
+
+    @property
+    def foreign_sources(self) -> int:
+        """Stage-1 groups that start from another sweep's run."""
+        return sum(isinstance(src, Path) for src in self.source.values())
 
     @property
     def finished_earlier(self) -> int:

@@ -275,8 +275,10 @@ def test_a_sweep_starts_from_another_sweeps_stage1(two_runs, pool, tmp_path):
     source = out / "policy=fisherrf"
     recorded = (source / "config.toml").stat().st_mtime_ns
     path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["uniform_radius"]\n')
-    rows = run_sweep(path, tmp_path / "other", executor=pool, stage1_from=[tmp_path, out])
+    seen = []
+    rows = run_sweep(path, tmp_path / "other", executor=pool, stage1_from=[tmp_path, out], progress=lambda *a: seen.append(a[2]))
     assert [(r["status"], r["stage1_from"]) for r in rows] == [("ok", str(source.absolute()))]
+    assert "1 stage-1 groups, 1 from other folders" in seen[0]
     run_dir = tmp_path / "other" / "policy=uniform_radius"
     assert _steps(run_dir)[0]["reused_from"] == str(source.absolute())
     # the same run with its own stage 1
