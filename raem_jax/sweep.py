@@ -58,6 +58,7 @@ executable is the one the compiler made, so the metrics stay bitwise the same.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import csv
 import dataclasses
 import io
@@ -331,19 +332,43 @@ def _execute_in_pool(task: dict) -> dict:
     after every mapping iteration, never inside a write) it unwinds, and the worker ends; the run
     resumes after its last finished step on a rerun.
     """
-    stopping = threading.Event()
+    stopping, done = threading.Event(), threading.Event()
 
     def progress(*args, **kwargs):
         if stopping.is_set():
             raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: stopping.set())
+    _watch_parent(stopping, done)
     try:
         return _execute(task, progress)
     except KeyboardInterrupt:
         os._exit(130)
     finally:
+        done.set()
         signal.signal(signal.SIGTERM, previous)
+
+
+def _watch_parent(stopping: threading.Event, done: threading.Event, poll_s: float = 0.5) -> threading.Thread:
+    """Stop this worker's run if the sweep's process dies while it runs (killed: it could not stop it).
+
+    A daemon thread polls the parent process until ``done``; once the worker is orphaned it sets
+    ``stopping`` (the run unwinds at its next progress report) and ends the process after
+    :data:`STOP_GRACE_S` if the run has not, as the sweep itself would have (:meth:`_LocalBackend.abort`).
+    """
+    parent = os.getppid()
+
+    def watch():
+        while not done.wait(poll_s):
+            if os.getppid() != parent:
+                stopping.set()
+                if not done.wait(STOP_GRACE_S):
+                    os._exit(137)
+                return
+
+    thread = threading.Thread(target=watch, name="raem-sweep-parent-watch", daemon=True)
+    thread.start()
+    return thread
 
 
 def _metrics_fields(m: RunMetrics) -> dict:
@@ -601,9 +626,31 @@ def run_sweep(
     if compile_cache is not False and executor is None:
         cache = str(_cache_folder(compile_cache, out, _configured_cache()).resolve())
     be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
-    _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
+    with _terminate_as_interrupt():
+        _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
     plan.write_summary()
     return plan.ordered_rows()
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """While the sweep runs, SIGTERM (``kill``, a scheduler's time limit) stops it as Ctrl-C does.
+
+    Without it the sweep's process would end at once and leave its workers running, writing to
+    run directories that a rerun would write to as well. In the main thread only (signals).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _stage1_folders(stage1_from, out: Path) -> list[Path]:

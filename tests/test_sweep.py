@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -521,8 +522,10 @@ def _terminal_sigint() -> None:
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
-def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
-    """`raem sweep` in its own process group (a terminal's), sent Ctrl-C twice 0.3 s apart while its
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path, stop):
+    """`raem sweep` in its own process group (a terminal's), sent Ctrl-C twice 0.3 s apart (or SIGTERM
+    to the sweep's process alone, as ``kill PID`` or a scheduler's time limit sends it) while its
     worker runs step 1: exit status 130, no traceback, no temporary file, no process left; the
     summary says the run was interrupted, and a rerun resumes after step 0."""
     quick = ROOT / "experiments" / "configs" / "quick.toml"
@@ -541,10 +544,12 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
             time.sleep(0.1)
         assert steps.is_file(), f"the sweep never finished its initial view: {p.poll()}"
         step0 = steps.read_text()
-        for k in range(2):
+        for k in range(2 if stop == "ctrl-c" else 0):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGINT)
             time.sleep(0.3 * (k == 0))
+        if stop == "sigterm":
+            os.kill(p.pid, signal.SIGTERM)
         _, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:  # a hang fails the test instead of hanging it
@@ -578,3 +583,22 @@ def test_ctrl_c_stops_a_sweep_cleanly_and_a_rerun_resumes(tmp_path):
 
 class _Stop(Exception):
     """Stops a run at its first progress report."""
+
+
+def test_a_worker_stops_its_run_when_the_sweep_dies(monkeypatch):
+    """A pool worker whose sweep was killed (its parent gone) asks its run to stop; until then, and
+    once the run has ended, it leaves the run alone."""
+    stopping, done = threading.Event(), threading.Event()
+    watch = sweep_mod._watch_parent(stopping, done, poll_s=0.01)
+    time.sleep(0.1)
+    assert not stopping.is_set()  # the parent lives
+    monkeypatch.setattr(sweep_mod.os, "getppid", lambda: -1)  # orphaned: reparented
+    assert stopping.wait(5)
+    done.set()  # the run unwound within the grace period: the thread ends, the process lives on
+    watch.join(5)
+    assert not watch.is_alive()
+    stopping, done = threading.Event(), threading.Event()
+    watch = sweep_mod._watch_parent(stopping, done, poll_s=0.01)
+    done.set()  # a run that ends first: the thread ends without a word
+    watch.join(5)
+    assert not watch.is_alive() and not stopping.is_set()
