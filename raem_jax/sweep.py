@@ -535,7 +535,7 @@ def _stage1_done(run_dir: Path, config: ExperimentConfig) -> bool:
     from .experiment import rundir
 
     try:
-        return rundir.state_path(run_dir, None).is_file() and rundir.finished_steps(run_dir) >= config.protocol.stage1_views + 1
+        return rundir.stage1_finished(run_dir, config.protocol.stage1_views)
     except (OSError, ValueError):
         return False
 

@@ -85,3 +85,13 @@ def test_a_step_log_missing_a_key_is_named(tmp_path):
     assert rundir.finished_steps(tmp_path) == 1  # the log's length needs no record read
     with pytest.raises(rundir.RunDirError, match="steps.jsonl: evaluation: missing keys 'alpha'.*force=True"):
         rundir.read_steps(tmp_path)
+
+
+@pytest.mark.parametrize("steps, state, done", [(3, True, True), (4, True, True), (2, True, False), (3, False, False), (0, False, False)])
+def test_stage1_finished_needs_the_state_and_every_stage1_step(tmp_path, steps, state, done):
+    # stage 1 of 2 views is 3 steps (the initial view, then 2); its state file is the stage-1 mapper
+    (tmp_path / "steps.jsonl").write_text("".join(json.dumps({"step": k}) + "\n" for k in range(steps)))
+    if state:
+        rundir.state_path(tmp_path, None).parent.mkdir()
+        rundir.state_path(tmp_path, None).write_bytes(b"")
+    assert rundir.stage1_finished(tmp_path, 2) is done

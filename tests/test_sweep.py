@@ -166,6 +166,13 @@ def test_shipped_sweeps_expand():
     assert len(rest.runs) == 96 and all(dump_experiment_config(r.config) == full.get(r.name) for r in rest.runs)
     assert {r.config.seed for r in rest.runs} == {1, 2} and {r.config.policy.name for r in rest.runs} == {
         "fisherrf", "raem_fisherrf", "risk_eig", "random", "ray_entropy", "raem_ray_entropy"}
+    abl12 = load_sweep(ROOT / "experiments" / "sweeps" / "table1_128_ablations12.toml")  # its fourth: the ablations on seeds 1-2
+    assert len(abl12.runs) == 32 and all(dump_experiment_config(r.config) == full.get(r.name) for r in abl12.runs)
+    assert {stage1_key(r.config) for r in abl12.runs} == {stage1_key(r.config) for r in rest.runs}
+    left = set(full) - {r.name for r in core.runs + part.runs + rest.runs + abl12.runs}
+    seed0 = {("oracle", 0), ("ray_entropy", 0), ("raem_ray_entropy", 0)}  # the rest: seed 0's ceiling and ray pair, then the oracle on seeds 1-2
+    assert {(r.config.policy.name, r.config.seed) for r in t128.runs if r.name in left} == seed0 | {("oracle", 1), ("oracle", 2)}
+    assert len(left) == 3 * 8 + 2 * 8
     t2_128 = load_sweep(ROOT / "experiments" / "sweeps" / "table2_128.toml")  # Table II starts from Table I's stage 1
     assert {stage1_key(r.config) for r in t2_128.runs} <= {stage1_key(r.config) for r in rest.runs + core.runs}
     close = load_sweep(ROOT / "experiments" / "sweeps" / "monastery_close.toml")  # loads without the mesh: a run reads it

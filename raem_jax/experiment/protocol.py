@@ -436,8 +436,7 @@ def run_experiment(
                 f"stage1_from {stage1_from}: its stage 1 differs from this config's "
                 "(scene, capture, protocol, mapping, stage-1 policy or seed)"
             )
-        n1 = config.protocol.stage1_views + 1
-        if not rundir.state_path(stage1_from, None).is_file() or rundir.finished_steps(stage1_from) < n1:
+        if not rundir.stage1_finished(stage1_from, config.protocol.stage1_views):
             raise rundir.RunDirError(f"stage1_from {stage1_from}: the run has not finished stage 1")
     for what, f in (("mesh", config.scene.mesh), ("path", config.scene.path)):
         if f is not None and not Path(f).is_file():

@@ -38,6 +38,7 @@ __all__ = [
     "inspect",
     "prepare",
     "finished_steps",
+    "stage1_finished",
     "read_metrics",
     "read_steps",
     "start",
@@ -180,6 +181,11 @@ def read_steps(out_dir) -> list[StepRecord]:
 def finished_steps(out_dir) -> int:
     """How many steps of a run directory are finished (records in ``steps.jsonl``, read as JSON, in order)."""
     return len(_step_objects(Path(out_dir) / STEPS_FILE))
+
+
+def stage1_finished(out_dir, stage1_views: int) -> bool:
+    """Whether a run directory has saved its stage-1 state and recorded its ``stage1_views + 1`` stage-1 steps."""
+    return state_path(out_dir, None).is_file() and finished_steps(out_dir) >= stage1_views + 1
 
 
 def _step_objects(p: Path) -> list[dict]:
