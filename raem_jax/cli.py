@@ -7,7 +7,8 @@
   on the default scene for FisherRF and RaEM-FisherRF, sharing one stage 1, then the W2 table of
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
   a few dozen hand-placed Gaussians (no rendering, no fitting).
-- ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N] [--stage1-from DIR]`` runs a sweep file
+- ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N] [--stage1-from DIR]
+  [--no-compile-cache] [--no-pin-cpus]`` runs a sweep file
   (:mod:`raem_jax.sweep`); ``raem report DIR ... [--out DIR]`` writes its tables and plots
   (:mod:`raem_jax.report`).
 - ``raem view RUN_DIR [OTHER_RUN_DIR] [--port N] [--host H]`` shows a finished run, or two sharing
@@ -344,7 +345,8 @@ def _sweep(args: argparse.Namespace) -> int:
     bar = Progress(label=f"raem sweep {out}", unit="run")
     try:
         rows = run_sweep(sweep, out, backend=args.backend, jobs=args.jobs, address=args.address, force=args.force,
-                         compile_cache=not args.no_compile_cache, stage1_from=args.stage1_from, progress=bar)
+                         compile_cache=not args.no_compile_cache, stage1_from=args.stage1_from,
+                         pin_cpus=not args.no_pin_cpus, progress=bar)
     finally:
         bar.close()
     width = max(len(r["run"]) for r in rows)
@@ -352,7 +354,7 @@ def _sweep(args: argparse.Namespace) -> int:
     for r in rows:
         w2m, w2j, wall = (r.get(k) for k in ("w2_mean", "w2_joint", "wall_s"))
         cells = [_num(x) if isinstance(x, (float, str)) else "-" for x in (w2m, w2j)]
-        print(f"{r['run']:<{width}} {r['status']:>8} {cells[0]:>9} {cells[1]:>9} {wall if wall is None else f'{wall:.0f}':>9}")
+        print(f"{r['run']:<{width}} {r['status']:>8} {cells[0]:>9} {cells[1]:>9} {'-' if wall is None else f'{wall:.0f}':>9}")
     failed = [r for r in rows if r["status"] == "failed"]
     for r in failed:
         print(f"failed: {r['run']}: {_cli_words(str(r['error']))}")
@@ -488,6 +490,8 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("--stage1-from", action="append", default=[], metavar="DIR",
                        help="another sweep's output folder (repeatable): a stage-1 group with no stage 1 in --out "
                        "starts from a finished one there (same scene, capture, protocol, mapping, seed, stage-1 policy)")
+    sweep.add_argument("--no-pin-cpus", action="store_true",
+                       help="let the --jobs workers share all CPUs (default: each runs on its own share of them)")
     sweep.set_defaults(func=_sweep)
 
     report = sub.add_parser("report", help="Tables I and II with confidence intervals, and plots, from sweep or run directories",

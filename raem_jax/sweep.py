@@ -44,7 +44,9 @@ before any run starts. A run's name lists its values, e.g. ``scene=office,policy
 Backends: ``"local"``, a process pool of ``jobs`` workers (``spawn``: JAX is not fork-safe), and
 ``"ray"``, ``ray.remote`` tasks on the cluster at ``address`` or on a local Ray instance (the
 optional extra ``raem_jax[ray]``). Workers run with the caller's ``jax_enable_x64``; runs are
-deterministic on the CPU, so both backends give bitwise the same metrics.
+deterministic on the CPU, so both backends give bitwise the same metrics. While the local pool is
+full, each of its workers runs on its own share of the CPUs (``pin_cpus``), which changes where a
+run runs, never what it computes.
 
 The runs of a sweep share their array shapes, so they share compiled code: the sweep's own workers
 (the local pool's processes, Ray's tasks) keep JAX's persistent compilation cache in
@@ -389,15 +391,63 @@ def _metrics_fields(m: RunMetrics) -> dict:
 STOP_GRACE_S = 5.0
 
 
-class _LocalBackend:
-    """A process pool (spawn) of ``jobs`` workers, or a given executor."""
+def _cpu_shares(jobs: int, cpus: Sequence[int] | None = None) -> list[tuple[int, ...]] | None:
+    """The CPUs this process may run on (``cpus``; default its affinity) split into ``jobs``
+    contiguous shares of near-equal size, one per local worker.
 
-    def __init__(self, jobs: int, executor=None):
+    None where nothing is to split: one job, fewer CPUs than jobs, or a platform that cannot pin a
+    process (no ``os.sched_setaffinity``).
+    """
+    if cpus is None:
+        if not hasattr(os, "sched_setaffinity"):
+            return None
+        cpus = os.sched_getaffinity(0)
+    cpus = sorted(cpus)
+    if jobs < 2 or len(cpus) < jobs:
+        return None
+    size, extra = divmod(len(cpus), jobs)
+    bounds = list(itertools.accumulate([0] + [size + (k < extra) for k in range(jobs)]))
+    return [tuple(cpus[a:b]) for a, b in itertools.pairwise(bounds)]
+
+
+def _set_affinity(pid: int, cpus: Sequence[int]) -> None:
+    """Run every thread of process ``pid`` (``/proc/PID/task``) on ``cpus``; threads it starts later inherit it."""
+    tasks = Path(f"/proc/{pid}/task")
+    try:
+        tids = [int(t) for t in os.listdir(tasks)]
+    except OSError:  # no /proc (or the process has ended): its main thread alone
+        tids = [pid]
+    for tid in tids:
+        with contextlib.suppress(OSError):  # a thread or process that has ended since
+            os.sched_setaffinity(tid, cpus)
+
+
+class _LocalBackend:
+    """A process pool (spawn) of ``jobs`` workers, or a given executor.
+
+    With ``pin_cpus``, while every worker of the pool runs a run each one runs on its own share of
+    the CPUs (:func:`_cpu_shares`, :meth:`balance`), and while fewer run they all may use every
+    CPU: two runs on two cores then do not take turns on both (more runs per hour on a 2-core
+    machine, ``docs/benchmarks.md``, "The staged experiment"), and a run alone still has them all.
+    """
+
+    def __init__(self, jobs: int, executor=None, pin_cpus: bool = False):
         self.jobs, self.own = jobs, executor is None
+        self.shares = _cpu_shares(jobs) if pin_cpus and self.own else None
         self.executor = executor or self._pool()
 
     def _pool(self):
         return concurrent.futures.ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"))
+
+    def balance(self, running: int) -> None:
+        """Pin the workers to their shares of the CPUs when ``running`` runs fill the pool, else unpin them."""
+        if self.shares is None:
+            return
+        pids = sorted(p.pid for p in (getattr(self.executor, "_processes", None) or {}).values() if p.pid)
+        split = running >= self.jobs and len(pids) == len(self.shares)
+        every = sorted(itertools.chain.from_iterable(self.shares))
+        for pid, share in zip(pids, self.shares if split else [every] * len(pids)):
+            _set_affinity(pid, share)
 
     def _submit(self, task):
         if not self.own:
@@ -479,6 +529,9 @@ class _RayBackend:
         if self.own:
             ray.init(address=address, include_dashboard=False) if address else ray.init(include_dashboard=False)
         self.remote = ray.remote(num_cpus=1, max_retries=0)(_execute)
+
+    def balance(self, running: int) -> None:
+        """Ray places its tasks itself."""
 
     def submit(self, task):
         return self.remote.remote(task)
@@ -568,6 +621,7 @@ def run_sweep(
     executor: concurrent.futures.Executor | None = None,
     compile_cache: bool | str | os.PathLike = True,
     stage1_from: str | os.PathLike | Sequence[str | os.PathLike] = (),
+    pin_cpus: bool = True,
     progress: Callable[..., None] | None = None,
 ) -> list[dict]:
     """Run every run of ``sweep`` into ``out_dir/<run name>/``, skipping finished runs.
@@ -591,6 +645,10 @@ def run_sweep(
     - ``stage1_from``: other sweeps' output folders (one or several) to take a finished stage 1
       from, for a group that has none in ``out_dir``: any run directory there whose recorded
       config has the group's :func:`~raem_jax.experiment.stage1_key` and whose stage 1 is done.
+    - ``pin_cpus``: (``local``, the sweep's own pool) while ``jobs`` runs are in flight, each
+      worker runs on its own share of the CPUs this process may use, and on all of them while
+      fewer are (``os.sched_setaffinity``, where the platform has it and there are at least
+      ``jobs`` CPUs; :class:`_LocalBackend`). It changes no result, only how the runs share the cores.
     - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
 
     **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
@@ -625,7 +683,7 @@ def run_sweep(
     cache = None
     if compile_cache is not False and executor is None:
         cache = str(_cache_folder(compile_cache, out, _configured_cache()).resolve())
-    be = _LocalBackend(jobs, executor) if backend == "local" else _RayBackend(address)
+    be = _LocalBackend(jobs, executor, pin_cpus) if backend == "local" else _RayBackend(address)
     with _terminate_as_interrupt():
         _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
     plan.write_summary()
@@ -789,6 +847,7 @@ def _schedule(plan: _Plan, be, jobs: int, force: bool, settings: dict, progress)
                 run, src = ready.pop(0)
                 rows[run.name].update(status="running", stage1_from=str(src) if src else None)
                 running[be.submit(task(run, src))] = run
+            be.balance(len(running))
             for handle in be.wait(list(running)):
                 run = running.pop(handle)
                 res = be.result(handle)

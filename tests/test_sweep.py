@@ -420,6 +420,17 @@ def test_cli_sweep_help_and_errors(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("flags, kwargs", [([], {"pin_cpus": True, "compile_cache": True}),
+                                           (["--no-pin-cpus", "--no-compile-cache"], {"pin_cpus": False, "compile_cache": False})])
+def test_cli_sweep_passes_its_pool_settings(tmp_path, monkeypatch, capsys, flags, kwargs):
+    seen = {}
+    monkeypatch.setattr(sweep_mod, "run_sweep", lambda sweep, out, **kw: seen.update(kw) or [{"run": "x", "status": "ok"}])
+    good = _write(tmp_path / "sw", TWO_RUNS, name="good.toml")
+    assert cli.main(["sweep", str(good), "--out", str(tmp_path / "out"), "--jobs", "2", *flags]) == 0
+    assert capsys.readouterr().out.splitlines()[1].split() == ["x", "ok", "-", "-", "-"]  # a row without figures
+    assert {k: seen[k] for k in kwargs} == kwargs and seen["jobs"] == 2
+
+
 def test_summary_writes_non_finite_w2_as_text():
     from raem_jax.sweep import _csv_text
 
@@ -466,8 +477,11 @@ def test_schedule_is_a_dag_of_stage1_groups(tmp_path, monkeypatch):
         return {"status": "failed", "error": "RuntimeError: boom"} if failed else {"status": "ok", "w2_mean": 0.5, "wall_s": 0.2}
 
     monkeypatch.setattr(sweep_mod, "_execute", fake)
+    balanced = []  # the runs in flight each time the scheduler waits (what pins the pool's workers)
+    monkeypatch.setattr(sweep_mod._LocalBackend, "balance", lambda self, n: balanced.append(n))
     with concurrent.futures.ThreadPoolExecutor(2) as ex:
         rows = run_sweep(path, out, jobs=2, executor=ex)
+    assert balanced[0] == 2 and set(balanced) == {1, 2} and balanced[-1] == 1  # two groups at once; the last run alone
     status = {r["run"]: (r["status"], r["stage1_from"]) for r in rows}
     assert status == {
         "seed=0,policy=fisherrf": ("failed", None),
@@ -489,6 +503,45 @@ def test_schedule_is_a_dag_of_stage1_groups(tmp_path, monkeypatch):
         rows = run_sweep(path, out, jobs=2, executor=ex)
     assert [e for e in log if e[0] == "start"] == [("start", "seed=0,policy=fisherrf", str(out / "seed=0,policy=raem_fisherrf"))]
     assert [r["status"] for r in rows].count("skipped") == 5
+
+
+@pytest.mark.parametrize("jobs, cpus, shares", [
+    (2, [0, 1], [(0,), (1,)]),
+    (3, range(16), [(0, 1, 2, 3, 4, 5), (6, 7, 8, 9, 10), (11, 12, 13, 14, 15)]),
+    (2, [3, 5, 8], [(3, 5), (8,)]),  # the CPUs the sweep may use, in order, whatever their numbers
+    (1, [0, 1], None), (4, [0, 1], None),  # nothing to split: one job, or fewer CPUs than jobs
+])  # fmt: skip
+def test_cpu_shares_split_the_cpus_in_contiguous_near_equal_parts(jobs, cpus, shares):
+    assert sweep_mod._cpu_shares(jobs, cpus) == shares
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to pin to")
+def test_the_pool_pins_its_workers_while_all_run_and_frees_them_after():
+    """Two workers busy: each runs (every thread of it) on its own share; one busy: both on every CPU."""
+    mine = os.sched_getaffinity(0)
+
+    def affinities(pid):
+        return [os.sched_getaffinity(int(t)) for t in os.listdir(f"/proc/{pid}/task")]
+
+    be = sweep_mod._LocalBackend(2, pin_cpus=True)
+    try:
+        busy = [be.executor.submit(time.sleep, 3) for _ in range(2)]
+        be.balance(2)
+        pids = sorted(p.pid for p in be.executor._processes.values())
+        assert len(pids) == 2
+        assert all(a == set(share) for pid, share in zip(pids, be.shares) for a in affinities(pid))
+        assert set(be.shares[0]) | set(be.shares[1]) == mine and not set(be.shares[0]) & set(be.shares[1])
+        be.balance(1)
+        assert all(a == mine for pid in pids for a in affinities(pid))
+        concurrent.futures.wait(busy)
+    finally:
+        be.close()
+    unpinned = sweep_mod._LocalBackend(2, pin_cpus=False)
+    assert unpinned.shares is None
+    unpinned.balance(2)  # nothing to do
+    unpinned.close()
+    with concurrent.futures.ThreadPoolExecutor(2) as ex:  # a given executor's processes are the caller's
+        assert sweep_mod._LocalBackend(2, ex, pin_cpus=True).shares is None
 
 
 def test_a_finished_groups_runs_go_before_later_groups(tmp_path, monkeypatch):
