@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from raem_jax import cli
-from raem_jax.report import collect_runs, table1, table2, write_report
+from raem_jax.report import collect_runs, stage1_disagreements, table1, table2, write_report, write_scale_report
 
 #: Student t quantiles t_{0.975, df} (tables), so that the expected intervals do not use scipy.
 T975 = {1: 12.706204736174707, 2: 4.302652729911275, 5: 2.570581835636314}
@@ -414,3 +414,24 @@ def test_scale_views_plot_keeps_one_color_per_column(tmp_path, monkeypatch):
             colors.setdefault(line.get_label(), set()).add(line.get_color())
     assert colors == {"fisherrf": {"C0"}, "raem": {"C1"}}
     assert [t.get_text() for t in fig.legends[0].get_texts()] == ["fisherrf", "raem"]
+
+
+@pytest.mark.parametrize("s1_raem, noted", [(0.3, False), (0.3000001, True)])
+def test_runs_that_share_a_stage1_config_but_not_its_w2_are_noted(tmp_path, s1_raem, noted):
+    root = tmp_path / "sweep"
+    _scale_run(root, 64, "default", "fisherrf", 0, s1=0.3, final=0.2, masks=[None])
+    _scale_run(root, 64, "default", "raem_fisherrf", 0, s1=s1_raem, final=0.1, masks=[3], seen=[4])
+    # another seed and another resolution are other stage-1 configs: never grouped with these
+    _scale_run(root, 64, "default", "raem_fisherrf", 1, s1=0.5, final=0.1, masks=[3], seen=[4])
+    other = tmp_path / "sweep128"
+    _scale_run(other, 128, "default", "fisherrf", 0, s1=0.25, final=0.2, masks=[None])
+    _scale_run(other, 128, "default", "raem_fisherrf", 0, s1=0.25, final=0.1, masks=[3], seen=[4])
+    notes = stage1_disagreements(collect_runs([root, other]))
+    assert len(notes) == int(noted)
+    if noted:
+        assert "scene default, seed 0" in notes[0] and "0.3 to 0.3" in notes[0]
+        assert "`w=64,scene=default,policy=fisherrf,seed=0`" in notes[0] and "`w=64,scene=default,policy=raem_fisherrf,seed=0`" in notes[0]
+    report = write_report([root], tmp_path / "report").read_text()
+    scale = write_scale_report([root, other], tmp_path / "scale").read_text()
+    for text in (report, scale):
+        assert ("share a stage-1 config but not its W2" in text) == noted

@@ -30,6 +30,9 @@ scenes (``overall``: every scene and seed):
   ceiling's gain, ``sum(gain) / sum(oracle gain)`` over the scene-seeds where the oracle ran; the
   oracle (a diagnostic) is listed apart, last; each column's final W2 paired against FisherRF's,
   RaEM-FisherRF's, random's and ``risk_eig``'s (those that ran), and per scene.
+- Stage-1 agreement (:func:`stage1_disagreements`): runs that share a stage-1 config should share
+  its W2 after stage 1; a group where it differs (its stage 1 ran again, on another machine) is
+  noted in the report, since its pairs then mix two stage-1 maps.
 - The scale study (:func:`scale_table`, ``raem report --scale``): FisherRF and RaEM-FisherRF on the
   scene-seeds they share at every view resolution, with the mask sizes and the share of
   candidates that see the mask.
@@ -39,10 +42,10 @@ runs that failed, did not finish or have a non-finite W2 are listed and left out
 """
 
 from .scale import resolution_of, scale_table
-from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, stage2_table, table1, table2
+from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, stage1_disagreements, stage2_table, table1, table2
 from .write import write_report, write_scale_report
 
 __all__ = [
-    "ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "resolution_of", "scale_table", "stage2_table", "table1",
-    "table2", "write_report", "write_scale_report",
+    "ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "resolution_of", "scale_table", "stage1_disagreements",
+    "stage2_table", "table1", "table2", "write_report", "write_scale_report",
 ]

@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..experiment import load_run_config
+from ..experiment import load_run_config, stage1_key
 from ..experiment.records import RunMetrics
 from ..policies import BETA1, get_policy, policy_names
 
 __all__ = [
     "ABSENT", "CRITICAL_CLEARANCE", "FLOOR", "METRICS", "PAIRS", "STAGE2_BASELINES", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
     "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE", "PHASES", "wall_table",
-    "usable_runs",
+    "stage1_disagreements", "usable_runs",
 ]
 
 #: Table I: (baseline policy, RaEM policy) pairs, and the floor.
@@ -198,6 +198,34 @@ def usable_runs(runs: Sequence[ReportRun]) -> tuple[list[ReportRun], list[str]]:
         by_key[key] = r
         keep.append(r)
     return keep, notes
+
+
+def stage1_disagreements(runs: Sequence[ReportRun]) -> list[str]:
+    """Notes on the runs that share a stage-1 config but not its result: their W2 after stage 1 differs.
+
+    Runs whose configs differ only in stage 2 run the same stage 1 (a sweep runs it once and the
+    others start from it), and the tables pair them as one map. A stage 1 run again (on another
+    machine, or with other code: XLA's CPU code is not bitwise the same across machines) gives a
+    close but not bitwise equal map, and such pairs then mix two maps. They stay in the tables;
+    each group is noted with its spread.
+    """
+    groups: dict[str, list[ReportRun]] = {}
+    for r in runs:
+        if r.status != "ok" or r.metrics.w2_mean_after_stage1 is None:
+            continue
+        try:
+            key = stage1_key(load_run_config(r.config_text))
+        except ValueError:  # a policy this process has not registered: its stage 1 is not known here
+            continue
+        groups.setdefault(key, []).append(r)
+    notes = []
+    for rs in groups.values():
+        after = {as_float(r.metrics.w2_mean_after_stage1) for r in rs}
+        if len(after) > 1:
+            notes.append(f"{len(rs)} runs of scene {rs[0].scene}, seed {rs[0].seed} share a stage-1 config but not its W2 "
+                         f"({min(after):.6g} to {max(after):.6g} after stage 1: the stage 1 ran more than once); their pairs mix "
+                         f"{len(after)} stage-1 maps: " + ", ".join(f"`{r.path.name}`" for r in rs))
+    return notes
 
 
 def scenes_of(runs) -> list[str]:

@@ -26,6 +26,7 @@ from .tables import (
     mean_ci,
     raem_column,
     scenes_of,
+    stage1_disagreements,
     stage2_table,
     table1,
     table2,
@@ -229,6 +230,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
         raise ValueError(f"report output {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     ok, notes = usable_runs(runs)
+    notes += stage1_disagreements(ok)
     scenes = scenes_of(ok)
     tables = _write_tables(out, runs, scenes)
     plots = _write_plots(out, ok, scenes)
@@ -416,7 +418,8 @@ def write_scale_report(dirs: Sequence, out_dir) -> Path:
     """
     if not dirs:
         raise ValueError("report: give at least one directory")
-    t = scale_table(collect_runs(dirs))
+    runs = collect_runs(dirs)
+    t = scale_table(runs)
     resolutions = sorted({r["resolution"] for r in t["rows"]})
     if len(resolutions) < 2 or not t["scene_seeds"]:
         raise ValueError(f"scale report: need FisherRF and RaEM-FisherRF runs of the same scene-seeds at two or more resolutions; "
@@ -436,6 +439,8 @@ def write_scale_report(dirs: Sequence, out_dir) -> Path:
         "",
         f"Inputs: {', '.join(f'`{d}`' for d in dirs)}. Scene-seeds where both ran at every resolution: "
         + ", ".join(f"{s} seed {k}" for s, k in t["scene_seeds"]) + ".",
+        "",
+        *(f"Note: {n}" for n in stage1_disagreements(usable_runs(runs)[0])),
         "",
         "Each cell: mean ± 95 % Student-t half-width (n). Mask: |M(p)| with the paper's beta1 = 0.2, beta2 = 1 on the map each "
         "stage-2 step selected on (every stage-2 step of the column's runs). Seen: the share of a stage-2 step's candidates that "
