@@ -435,3 +435,29 @@ def test_runs_that_share_a_stage1_config_but_not_its_w2_are_noted(tmp_path, s1_r
     scale = write_scale_report([root, other], tmp_path / "scale").read_text()
     for text in (report, scale):
         assert ("share a stage-1 config but not its W2" in text) == noted
+
+
+def test_per_run_table_lists_every_scene_seed(tmp_path):
+    from raem_jax.report import per_run_table
+
+    root = tmp_path / "sweep"
+    _scale_run(root, 64, "zeta", "fisherrf", 1, s1=0.4, final=0.3, masks=[None, None])
+    _scale_run(root, 64, "zeta", "raem_fisherrf", 1, s1=0.4, final=0.2, masks=[0, 7], seen=[None, 5])
+    _scale_run(root, 64, "zeta", "random", 0, s1=0.5, final=0.45, masks=[None, None])
+    _scale_run(root, 64, "eta", "fisherrf", 0, s1=0.1, final=0.05, masks=[None, None])
+    t = per_run_table(collect_runs([root]))
+    assert t["columns"] == ["fisherrf", "raem_fisherrf b1=0.2", "random"]
+    # scenes in the order the runs were read (path order: eta first), then seeds
+    assert [(r["scene"], r["seed"]) for r in t["rows"]] == [("eta", 0), ("zeta", 0), ("zeta", 1)]
+    eta, zeta0, zeta1 = t["rows"]
+    assert eta["final"] == {"fisherrf": 0.05} and eta["mask"] is None and eta["after_stage1"] == 0.1
+    assert zeta0["final"] == {"random": 0.45} and zeta0["after_stage1"] == 0.5
+    assert zeta1["final"] == {"fisherrf": 0.3, "raem_fisherrf b1=0.2": 0.2}
+    assert zeta1["mask"] == [0, 7] and zeta1["seen"] == [None, 5]
+    out = tmp_path / "report"
+    text = write_report([root], out).read_text()
+    assert "| zeta | 1 | 0.4000 | 0.3000 | 0.2000 | – | [0, 7] | [None, 5] |" in text
+    assert "| eta | 0 | 0.1000 | 0.0500 | – | – | – | – |" in text
+    rows = list(csv.DictReader((out / "per_run.csv").open()))
+    assert rows[2]["raem_mask_paper"] == "0;7" and rows[2]["raem_mask_seen"] == ";5" and rows[0]["random"] == ""
+    assert float(rows[1]["random"]) == 0.45

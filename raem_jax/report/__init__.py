@@ -29,7 +29,8 @@ scenes (``overall``: every scene and seed):
   gain (their difference), the fallbacks (empty and unseen masks), and the share of the oracle
   ceiling's gain, ``sum(gain) / sum(oracle gain)`` over the scene-seeds where the oracle ran; the
   oracle (a diagnostic) is listed apart, last; each column's final W2 paired against FisherRF's,
-  RaEM-FisherRF's, random's and ``risk_eig``'s (those that ran), and per scene.
+  RaEM-FisherRF's, random's and ``risk_eig``'s (those that ran), and per scene; and per scene and
+  seed (:func:`per_run_table`), with RaEM-FisherRF's mask sizes and how many candidates saw them.
 - Stage-1 agreement (:func:`stage1_disagreements`): runs that share a stage-1 config should share
   its W2 after stage 1; a group where it differs (its stage 1 ran again, on another machine) is
   noted in the report, since its pairs then mix two stage-1 maps.
@@ -42,10 +43,10 @@ runs that failed, did not finish or have a non-finite W2 are listed and left out
 """
 
 from .scale import resolution_of, scale_table
-from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, stage1_disagreements, stage2_table, table1, table2
+from .tables import ReportRun, collect_runs, column_of, mean_ci, paired_comparison, per_run_table, stage1_disagreements, stage2_table, table1, table2
 from .write import write_report, write_scale_report
 
 __all__ = [
-    "ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "resolution_of", "scale_table", "stage1_disagreements",
+    "ReportRun", "collect_runs", "column_of", "mean_ci", "paired_comparison", "per_run_table", "resolution_of", "scale_table", "stage1_disagreements",
     "stage2_table", "table1", "table2", "write_report", "write_scale_report",
 ]

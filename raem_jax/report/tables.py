@@ -18,7 +18,7 @@ from ..policies import BETA1, get_policy, policy_names
 
 __all__ = [
     "ABSENT", "CRITICAL_CLEARANCE", "FLOOR", "METRICS", "PAIRS", "STAGE2_BASELINES", "ReportRun", "as_float", "collect_runs", "column_of", "mean_ci",
-    "paired_comparison", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE", "PHASES", "wall_table",
+    "paired_comparison", "per_run_table", "raem_column", "scenes_of", "stage2_table", "table1", "table2", "table2_columns", "TABLE2_REFERENCE", "PHASES", "wall_table",
     "stage1_disagreements", "usable_runs",
 ]
 
@@ -390,6 +390,38 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
             "against": against,
         })
     return rows
+
+
+def per_run_table(runs: Sequence[ReportRun]) -> dict:
+    """Every scene-seed's final W2 per stage-2 column, with RaEM-FisherRF's mask and its coverage.
+
+    **Returns:** A dict with ``columns`` (in :func:`stage2_table`'s order) and ``rows``, one per
+    ``(scene, seed)`` in scene order, then seed: ``scene``, ``seed``, ``after_stage1`` (the W2 mean
+    after stage 1 of the first run of the scene-seed), ``final`` (column -> its final W2 mean, the
+    columns that ran), ``mask`` (RaEM-FisherRF's paper mask size |M(p)| on each stage-2 step's map,
+    None without that run) and ``seen`` (how many of each step's candidates saw its mask; None
+    entries for an empty mask).
+    """
+    ok, _ = usable_runs(runs)
+    ok = [r for r in ok if r.metrics.w2_mean_after_stage1 is not None]
+    columns = sorted(dict.fromkeys(r.column for r in ok), key=lambda c: _diagnostic(next(r.policy for r in ok if r.column == c)))
+    raem = raem_column(ok, "raem_fisherrf")
+    order = {s: i for i, s in enumerate(scenes_of(ok))}
+    by: dict[tuple, list[ReportRun]] = {}
+    for r in ok:
+        by.setdefault((r.scene, r.seed), []).append(r)
+    rows = []
+    for (scene, seed), sel in sorted(by.items(), key=lambda kv: (order[kv[0][0]], kv[0][1])):
+        masked = next((r for r in sel if r.column == raem), None)
+        rows.append({
+            "scene": scene,
+            "seed": seed,
+            "after_stage1": as_float(sel[0].metrics.w2_mean_after_stage1),
+            "final": {r.column: as_float(r.metrics.w2_mean) for r in sel},
+            "mask": masked.metrics.raem_mask_sizes_paper_stage2 if masked else None,
+            "seen": masked.metrics.mask_seen_stage2 if masked else None,
+        })
+    return {"columns": columns, "rows": rows}
 
 
 #: The phases of a run's ``wall_s`` that the wall-time table lists, in order.

@@ -24,6 +24,7 @@ from .tables import (
     as_float,
     collect_runs,
     mean_ci,
+    per_run_table,
     raem_column,
     scenes_of,
     stage1_disagreements,
@@ -173,6 +174,30 @@ def _by_scene_md(rows, scenes) -> str:
     return "\n".join(lines)
 
 
+def _per_run_md(table) -> str:
+    """Every scene-seed's final W2 per column, with RaEM-FisherRF's mask and how many candidates saw it."""
+    if not table["rows"]:
+        return "No run with a stage 2."
+    cols = table["columns"]
+    lines = ["| scene | seed | after stage 1 | " + " | ".join(cols) + " | RaEM mask (paper, stage 2) | RaEM: candidates seeing it |",
+             "|---|---|---|" + "---|" * (len(cols) + 2)]
+    for r in table["rows"]:
+        cells = [f"{r['final'][c]:.4f}" if c in r["final"] else ABSENT for c in cols]
+        mask = ABSENT if r["mask"] is None else f"{list(r['mask'])}"
+        seen = ABSENT if r["seen"] is None else f"{list(r['seen'])}"
+        lines.append(f"| {r['scene']} | {r['seed']} | {r['after_stage1']:.4f} | " + " | ".join(cells) + f" | {mask} | {seen} |")
+    return "\n".join(lines)
+
+
+def _per_run_csv(table) -> str:
+    cols = table["columns"]
+    return _csv(("scene", "seed", "after_stage1", *cols, "raem_mask_paper", "raem_mask_seen"), [
+        [r["scene"], r["seed"], r["after_stage1"], *(r["final"].get(c) for c in cols),
+         None if r["mask"] is None else ";".join(map(str, r["mask"])),
+         None if r["seen"] is None else ";".join("" if x is None else str(x) for x in r["seen"])]
+        for r in table["rows"]])  # fmt: skip
+
+
 def _per_view_md(rows) -> str:
     """The W2 mean after each step, averaged over every scene and seed of a column."""
     rows = [r for r in rows if r["per_view"] is not None]
@@ -217,7 +242,7 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
     - ``out_dir``: where to write (default: ``report/`` in the first of ``dirs``).
 
     **Returns:** The path of ``report.md``. Files: ``table1.csv``, ``table1.md``, ``table2.csv``,
-    ``table2.md``, ``runs.csv`` (every run with its status), ``w2_table1.png``,
+    ``table2.md``, ``per_run.csv`` (:func:`~raem_jax.report.per_run_table`), ``runs.csv`` (every run with its status), ``w2_table1.png``,
     ``w2_table2.png``, ``risk_<scene>.png``, ``w2_views.png`` and ``environment/<run>.png`` (a
     copy of the first seed's masked-environment plot per scene and column). Raises ``ValueError`` for a
     directory that holds no run; a failed run is listed, never an error.
@@ -244,8 +269,9 @@ def write_report(dirs: Sequence, out_dir=None) -> Path:
 
 def _write_tables(out: Path, runs, scenes) -> dict:
     """Write ``table1``/``table2`` (CSV, Markdown) and ``runs.csv``; returns the Markdown tables and the stage-2 rows."""
-    t1, t2, s2 = table1(runs), table2(runs), stage2_table(runs)
+    t1, t2, s2, per_run = table1(runs), table2(runs), stage2_table(runs), per_run_table(runs)
     _write_text(out / "table1.csv", _table1_csv(t1))
+    _write_text(out / "per_run.csv", _per_run_csv(per_run))
     _write_text(out / "table2.csv", _table2_csv(t2))
     t1_md = "\n\n".join(f"**{m}**\n\n{_table1_md(t1, m)}" for m in METRICS)
     t2_md = _table2_md(t2, scenes)
@@ -255,7 +281,7 @@ def _write_tables(out: Path, runs, scenes) -> dict:
         [os.path.relpath(r.path, out), r.status, r.scene, r.column, r.seed,
          as_float(r.metrics.w2_mean) if r.metrics else None, as_float(r.metrics.w2_joint) if r.metrics else None, r.error]
         for r in runs]))  # fmt: skip
-    return {"table1": t1_md, "table2": t2_md, "stage2": s2}
+    return {"table1": t1_md, "table2": t2_md, "stage2": s2, "per_run": _per_run_md(per_run)}
 
 
 def _write_plots(out: Path, ok, scenes) -> list[tuple[str, str]]:
@@ -334,6 +360,12 @@ def _markdown(dirs, runs, ok, notes, scenes, tables: dict, plots) -> list[str]:
         "Final W2 per scene (mean ± 95 % half-width over seeds, runs):",
         "",
         _by_scene_md(tables["stage2"], scenes),
+        "",
+        "Final W2 mean per scene and seed (`–`: the column did not run there); RaEM mask: |M(p)| with the paper's "
+        "beta1 = 0.2 on the map each of RaEM-FisherRF's stage-2 steps selected on, and how many of that step's candidates see "
+        "it (`None`: an empty mask, the step used FisherRF's score). CSV: [per_run.csv](per_run.csv).",
+        "",
+        tables["per_run"],
         "",
         "W2 mean after each step (step 0: the initial view), averaged over every scene and seed of the column:",
         "",
