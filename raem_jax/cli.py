@@ -489,7 +489,8 @@ def _parser() -> argparse.ArgumentParser:
                             "DIR/.jax_cache, or in JAX_COMPILATION_CACHE_DIR where set)")
     sweep.add_argument("--stage1-from", action="append", default=[], metavar="DIR",
                        help="another sweep's output folder (repeatable): a stage-1 group with no stage 1 in --out "
-                       "starts from a finished one there (same scene, capture, protocol, mapping, seed, stage-1 policy)")
+                       "starts from a finished one there (same scene, capture, protocol, mapping, seed, stage-1 policy), and "
+                       "a run whose config equals a finished run's there is copied from it instead of run")
     sweep.add_argument("--no-pin-cpus", action="store_true",
                        help="let the --jobs workers share all CPUs (default: each runs on its own share of them)")
     sweep.set_defaults(func=_sweep)

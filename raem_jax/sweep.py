@@ -35,7 +35,9 @@ before any run starts. A run's name lists its values, e.g. ``scene=office,policy
   runs of later groups, so that a sweep stopped part way holds whole groups); when the first
   fails before finishing stage 1, the others run stage 1 themselves; a group with no stage 1 in
   ``out_dir`` starts from a finished one in another sweep's folder where one is named
-  (``stage1_from``: the same scene-seeds of another table share their stage 1);
+  (``stage1_from``: the same scene-seeds of another table share their stage 1), and a run whose
+  config equals a finished run's there is not run again: its record is copied (``reused``, its
+  source named in ``reused_from.txt``);
 - a run that fails is recorded (its error in the summary, its traceback in
   ``out_dir/errors/<run>.txt``) and the sweep goes on;
 - the summary, ``out_dir/sweep.json`` and ``out_dir/sweep.csv`` (one row per run: status, W2
@@ -69,6 +71,7 @@ import math
 import multiprocessing
 import os
 import re
+import shutil
 import signal
 import sys
 import threading
@@ -645,6 +648,9 @@ def run_sweep(
     - ``stage1_from``: other sweeps' output folders (one or several) to take a finished stage 1
       from, for a group that has none in ``out_dir``: any run directory there whose recorded
       config has the group's :func:`~raem_jax.experiment.stage1_key` and whose stage 1 is done.
+      A run not started in ``out_dir`` whose config equals a finished run's there (Table II's
+      paper-radius column is Table I's RaEM-FisherRF) is that run: its record (:data:`REUSED_ENTRIES`)
+      is copied into its directory and it is not run again (status ``reused``).
     - ``pin_cpus``: (``local``, the sweep's own pool) while ``jobs`` runs are in flight, each
       worker runs on its own share of the CPUs this process may use, and on all of them while
       fewer are (``os.sched_setaffinity``, where the platform has it and there are at least
@@ -652,10 +658,10 @@ def run_sweep(
     - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
 
     **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
-    ``skipped`` = finished earlier, ``failed``), ``scene``, ``policy``, ``seed``, ``w2_mean``,
-    ``w2_joint``, ``wall_s``, ``mask_empty_steps``, ``stage2_steps``, ``stage1_from`` (the run
-    whose stage 1 it started from: a run name of this sweep, or the path of another sweep's
-    run), ``error``. Raises :class:`SweepError` for bad arguments,
+    ``skipped`` = finished earlier, ``reused`` = copied from another folder's finished run, ``failed``),
+    ``scene``, ``policy``, ``seed``, ``w2_mean``, ``w2_joint``, ``wall_s``, ``mask_empty_steps``,
+    ``stage2_steps``, ``stage1_from`` (the run whose stage 1 it started from: a run name of this
+    sweep, or the path of another sweep's run; for a reused run, the run it was copied from), ``error``. Raises :class:`SweepError` for bad arguments,
     before any run.
     """
     sweep = _checked(sweep, backend, jobs, address, executor)
@@ -670,10 +676,12 @@ def run_sweep(
         raise SweepError(f"output {out} exists and is not a directory")
     sources = _stage1_folders(stage1_from, out)
     progress = progress or (lambda done, total, phase: None)
+    reused = _reuse_finished(sweep, out, sources) if sources else {}
     plan = _Plan(sweep, out, sources)
     total, done = len(sweep.runs), plan.finished_earlier
     plan.write_summary()
     foreign = f", {plan.foreign_sources} from {'another folder' if len(sources) == 1 else 'other folders'}" if sources else ""
+    foreign += f", {len(reused)} reused from {'it' if len(sources) == 1 else 'them'}" if reused else ""
     progress(done, total, f"{total} runs, {done} finished earlier, {len(plan.groups)} stage-1 groups{foreign} ({backend}, {jobs} at once)")
     if done == total:
         return plan.ordered_rows()
@@ -740,6 +748,52 @@ def _foreign_stage1(folders: Sequence[Path]) -> dict[str, Path]:
     return found
 
 
+#: What a reused run's directory receives from its twin (the small record; never maps, frames or state).
+REUSED_ENTRIES = ("config.toml", "metrics.json", "steps.jsonl", "plots")
+#: The file in a reused run's directory that names the run it was copied from.
+REUSED_FILE = "reused_from.txt"
+
+
+def _reuse_finished(sweep: Sweep, out: Path, folders: Sequence[Path]) -> dict[str, Path]:
+    """Copy into ``out`` the record of every run not started there whose config equals a finished run's in ``folders``.
+
+    A twin is a run directory there with a ``metrics.json`` whose recorded config, read as this
+    code reads it (:func:`~raem_jax.experiment.load_run_config`, its file left as it is), dumps to
+    the run's config text. The copy is written beside the run's directory and renamed into place,
+    so a run directory is whole or absent. **Returns:** run name -> the twin it was copied from.
+    """
+    from .experiment import load_run_config, rundir
+
+    pending = {dump_experiment_config(r.config): r for r in sweep.runs if not (out / r.name).exists()}
+    reused: dict[str, Path] = {}
+    if not pending:
+        return reused
+    for folder in folders:
+        for run_dir in sorted(p for p in folder.iterdir() if (p / rundir.METRICS_FILE).is_file()):
+            try:
+                text = dump_experiment_config(load_run_config(run_dir / rundir.CONFIG_FILE))
+                rundir.read_metrics(run_dir)
+            except (OSError, ValueError, rundir.RunDirError):  # a record this code cannot read is no twin
+                continue
+            run = pending.pop(text, None)
+            if run is None:
+                continue
+            tmp = out / f".{run.name}.reuse"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            for entry in REUSED_ENTRIES:
+                src = run_dir / entry
+                if src.is_dir():
+                    shutil.copytree(src, tmp / entry)
+                elif src.is_file():
+                    shutil.copy2(src, tmp / entry)
+            atomic_write_text(tmp / rundir.CONFIG_FILE, text)  # the record in today's form, as the run would write it
+            atomic_write_text(tmp / REUSED_FILE, f"{run_dir}\n")
+            tmp.rename(out / run.name)
+            reused[run.name] = run_dir
+    return reused
+
+
 def _checked(sweep, backend: str, jobs, address, executor) -> Sweep:
     """The sweep (loaded from its file when a path is given), after checking the run arguments."""
     if not isinstance(sweep, Sweep):
@@ -772,6 +826,9 @@ class _Plan:
             m = _finished(out / r.name, r.config, self.texts[r.name])
             if m is not None:
                 self.rows[r.name].update(status="skipped", **_metrics_fields(m), wall_s=(m.wall_s or {}).get("run"))
+                with contextlib.suppress(OSError):  # a record copied from another folder's run says which
+                    twin = (out / r.name / REUSED_FILE).read_text().strip()
+                    self.rows[r.name].update(status="reused", stage1_from=twin)
         # groups of one stage 1, in order of first appearance; each group's stage-1 source (a run that has it)
         self.groups: dict[str, list[SweepRun]] = {}
         for r in sweep.runs:
@@ -791,7 +848,7 @@ class _Plan:
 
     @property
     def finished_earlier(self) -> int:
-        return sum(row["status"] == "skipped" for row in self.rows.values())
+        return sum(row["status"] in ("skipped", "reused") for row in self.rows.values())
 
     def has_stage1(self, run: SweepRun) -> bool:
         return _has_stage1(self.out / run.name, run.config, self.texts[run.name])

@@ -175,6 +175,10 @@ def test_shipped_sweeps_expand():
     assert len(left) == 3 * 8 + 2 * 8
     t2_128 = load_sweep(ROOT / "experiments" / "sweeps" / "table2_128.toml")  # Table II starts from Table I's stage 1
     assert {stage1_key(r.config) for r in t2_128.runs} <= {stage1_key(r.config) for r in rest.runs + core.runs}
+    # and its paper-radius column is Table I's RaEM-FisherRF runs (the same configs: --stage1-from reuses them)
+    paper = [dump_experiment_config(r.config) for r in t2_128.runs if r.config.policy.name == "raem_fisherrf"
+             and r.config.policy.policy().beta1 == 0.2]  # fmt: skip
+    assert len(paper) == 9 and set(paper) <= set(full.values())
     close = load_sweep(ROOT / "experiments" / "sweeps" / "monastery_close.toml")  # loads without the mesh: a run reads it
     assert [r.config.policy.name for r in close.runs] == ["fisherrf", "raem_fisherrf", "risk_eig"]
     assert len({stage1_key(r.config) for r in close.runs}) == 1 and Path(close.runs[0].config.scene.path).name == "monastery_path_close.csv"
@@ -298,6 +302,37 @@ def test_a_sweep_starts_from_another_sweeps_stage1(two_runs, pool, tmp_path):
     other = _write(tmp_path / "sw2", 'base = "micro.toml"\n[set]\nseed = 1\n[grid]\n"policy.name" = ["uniform_radius"]\n')
     rows = run_sweep(other, tmp_path / "seed1", executor=pool, stage1_from=out)
     assert [(r["status"], r["stage1_from"]) for r in rows] == [("ok", None)]
+
+
+def test_a_run_equal_to_another_folders_finished_run_is_reused(two_runs, pool, tmp_path):
+    """``stage1_from``: a run whose config equals a finished run's there is copied, not run again."""
+    _, out, ref_rows, _ = two_runs
+    twin = out / "policy=raem_fisherrf"
+    before = {p.name: p.stat().st_mtime_ns for p in twin.iterdir()}
+    path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["raem_fisherrf", "uniform_radius"]\n')
+    seen, other = [], tmp_path / "other"
+    (other / "policy=uniform_radius").mkdir(parents=True)  # a run directory already there is never replaced
+    rows = run_sweep(path, other, executor=pool, stage1_from=out, progress=lambda *a: seen.append(a[2]))
+    assert [(r["run"], r["status"], r["stage1_from"]) for r in rows] == [
+        ("policy=raem_fisherrf", "reused", str(twin.absolute())), ("policy=uniform_radius", "ok", str((out / "policy=fisherrf").absolute()))]
+    assert "1 reused from it" in seen[0] and seen[0].startswith("2 runs, 1 finished earlier")
+    copy = other / "policy=raem_fisherrf"
+    assert (copy / "metrics.json").read_bytes() == (twin / "metrics.json").read_bytes()
+    assert (copy / "steps.jsonl").read_bytes() == (twin / "steps.jsonl").read_bytes()
+    assert (copy / "config.toml").read_text() == dump_experiment_config(load_sweep(path).run("policy=raem_fisherrf").config)
+    assert (copy / "reused_from.txt").read_text().strip() == str(twin.absolute())
+    assert not (copy / "maps").exists() and not (copy / "state").exists()  # the record only
+    assert rows[0]["w2_mean"] == ref_rows[1]["w2_mean"] and {p.name: p.stat().st_mtime_ns for p in twin.iterdir()} == before
+    assert not [p for p in other.iterdir() if p.name.startswith(".")]
+    # a rerun: the copy is a finished run of this sweep, still named as reused; nothing is written again
+    mtime = (copy / "metrics.json").stat().st_mtime_ns
+    again = run_sweep(path, other, executor=pool, stage1_from=out)
+    assert [r["status"] for r in again] == ["reused", "skipped"] and again[0]["stage1_from"] == str(twin.absolute())
+    assert (copy / "metrics.json").stat().st_mtime_ns == mtime
+    # without stage1_from, or with a config that differs, nothing is reused
+    alone = run_sweep(_write(tmp_path / "sw2", 'base = "micro.toml"\n[set]\n"policy.raem_fisherrf.beta1" = 0.25\n'
+                                               '[grid]\n"policy.name" = ["raem_fisherrf"]\n'), tmp_path / "other2", executor=pool, stage1_from=out)
+    assert [(r["status"], r["stage1_from"]) for r in alone] == [("ok", str((out / "policy=fisherrf").absolute()))]
 
 
 def test_cli_sweep_on_a_finished_sweep(two_runs, capsys):
