@@ -47,7 +47,7 @@ from .rendering import RenderOutput, pair_capacity, render, render_features
 from .report import ReportRun, collect_runs, write_report
 from .risk import avar, environment_mask, masking_radius, obstacle_mask, path_risk, value_at_risk
 from .scenes import Scene, load_scene
-from .sweep import Sweep, SweepError, SweepRun, load_sweep, run_sweep
+from .sweep import Sweep, SweepError, SweepRun, load_sweep, plan_sweep, run_sweep
 
 __all__ = [
     # modules
@@ -126,6 +126,7 @@ __all__ = [
     "Sweep",
     "SweepRun",
     "load_sweep",
+    "plan_sweep",
     "run_sweep",
     "ReportRun",
     "collect_runs",

@@ -8,7 +8,7 @@
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
   a few dozen hand-placed Gaussians (no rendering, no fitting).
 - ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N] [--stage1-from DIR]
-  [--no-compile-cache] [--no-pin-cpus]`` runs a sweep file
+  [--no-compile-cache] [--no-pin-cpus] [--dry-run]`` runs a sweep file (``--dry-run``: says what it would run)
   (:mod:`raem_jax.sweep`); ``raem report DIR ... [--out DIR]`` writes its tables and plots
   (:mod:`raem_jax.report`).
 - ``raem view RUN_DIR [OTHER_RUN_DIR] [--port N] [--host H]`` shows a finished run, or two sharing
@@ -341,6 +341,8 @@ def _sweep(args: argparse.Namespace) -> int:
             raise ValueError("--backend ray needs ray: pip install 'raem_jax[ray]'") from None
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("results") / Path(args.sweep).stem
+    if args.dry_run:
+        return _sweep_plan(sweep, out, args.stage1_from)
     _check_out(out)
     bar = Progress(label=f"raem sweep {out}", unit="run")
     try:
@@ -360,6 +362,21 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"failed: {r['run']}: {_cli_words(str(r['error']))}")
     print(f"{len(rows) - len(failed)} of {len(rows)} runs finished; summary: {out / 'sweep.csv'}, {out / 'sweep.json'}")
     return 1 if failed else 0
+
+
+def _sweep_plan(sweep, out: Path, stage1_from) -> int:
+    """``raem sweep --dry-run``: what the sweep would do into ``out``, one line per run, and the counts."""
+    from .sweep import plan_sweep
+
+    rows = plan_sweep(sweep, out, stage1_from=stage1_from)
+    width = max(len(r["run"]) for r in rows)
+    print(f"{'run':<{width}} {'action':>8}  source")
+    for r in rows:
+        print(f"{r['run']:<{width}} {r['action']:>8}  {r['source'] or '-'}")
+    counts = {a: sum(r["action"] == a for r in rows) for a in ("finished", "reuse", "full", "stage 2")}
+    print(f"{len(rows)} runs into {out}: {counts['finished']} finished, {counts['reuse']} to copy from another folder, "
+          f"{counts['full']} to run in full (stage 1 for their group), {counts['stage 2']} to run stage 2 only; nothing was run or written")
+    return 0
 
 
 # ------------------------------------------------------------------------------------ raem report
@@ -491,6 +508,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="another sweep's output folder (repeatable): a stage-1 group with no stage 1 in --out "
                        "starts from a finished one there (same scene, capture, protocol, mapping, seed, stage-1 policy), and "
                        "a run whose config equals a finished run's there is copied from it instead of run")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="print what each run would do (finished, reuse, full, stage 2) and from which source; run and write nothing")
     sweep.add_argument("--no-pin-cpus", action="store_true",
                        help="let the --jobs workers share all CPUs (default: each runs on its own share of them)")
     sweep.set_defaults(func=_sweep)

@@ -87,7 +87,7 @@ from .experiment.config import upgrade_record
 from .experiment.records import RunMetrics
 from .experiment.rundir import atomic_write_text, dumps
 
-__all__ = ["Sweep", "SweepError", "SweepRun", "load_sweep", "run_sweep"]
+__all__ = ["Sweep", "SweepError", "SweepRun", "load_sweep", "plan_sweep", "run_sweep"]
 
 #: The summary files a sweep writes into its output directory.
 SUMMARY_JSON, SUMMARY_CSV, ERRORS_DIR = "sweep.json", "sweep.csv", "errors"
@@ -561,29 +561,35 @@ class _RayBackend:
 
 
 # ------------------------------------------------------------------------------------ the sweep
-def _finished(run_dir: Path, config: ExperimentConfig, config_text: str) -> RunMetrics | None:
-    """The metrics of a finished run of ``config_text`` in ``run_dir``, else None (a record in an
-    older form of the same config counts, :func:`~raem_jax.experiment.config.upgrade_record`)."""
+def _records(run_dir: Path, config: ExperimentConfig, config_text: str, upgrade: bool = True) -> bool:
+    """Whether ``run_dir``'s ``config.toml`` records ``config_text``: an older form of the same config
+    counts, and with ``upgrade`` is rewritten in today's form (:func:`~raem_jax.experiment.config.upgrade_record`)."""
+    from .experiment import load_run_config, rundir
+
+    if upgrade:
+        upgrade_record(run_dir, config)
+    try:
+        recorded = (run_dir / rundir.CONFIG_FILE).read_text()
+        return recorded == config_text or (not upgrade and dump_experiment_config(load_run_config(recorded)) == config_text)
+    except (OSError, ValueError):
+        return False
+
+
+def _finished(run_dir: Path, config: ExperimentConfig, config_text: str, upgrade: bool = True) -> RunMetrics | None:
+    """The metrics of a finished run of ``config_text`` in ``run_dir``, else None (:func:`_records`)."""
     from .experiment import rundir
 
-    upgrade_record(run_dir, config)
+    if not _records(run_dir, config, config_text, upgrade):
+        return None
     try:
-        if (run_dir / rundir.CONFIG_FILE).read_text() != config_text:
-            return None
         return rundir.read_metrics(run_dir)
     except (OSError, rundir.RunDirError):
         return None
 
 
-def _has_stage1(run_dir: Path, config: ExperimentConfig, config_text: str) -> bool:
+def _has_stage1(run_dir: Path, config: ExperimentConfig, config_text: str, upgrade: bool = True) -> bool:
     """Whether ``run_dir`` holds a run of ``config_text`` whose stage 1 is finished (a stage-1 source)."""
-    from .experiment import rundir
-
-    upgrade_record(run_dir, config)
-    try:
-        return (run_dir / rundir.CONFIG_FILE).read_text() == config_text and _stage1_done(run_dir, config)
-    except OSError:
-        return False
+    return _records(run_dir, config, config_text, upgrade) and _stage1_done(run_dir, config)
 
 
 def _stage1_done(run_dir: Path, config: ExperimentConfig) -> bool:
@@ -676,7 +682,9 @@ def run_sweep(
         raise SweepError(f"output {out} exists and is not a directory")
     sources = _stage1_folders(stage1_from, out)
     progress = progress or (lambda done, total, phase: None)
-    reused = _reuse_finished(sweep, out, sources) if sources else {}
+    reused = _finished_twins(sweep, out, sources) if sources else {}
+    for name, twin in reused.items():
+        _reuse(twin, out / name, dump_experiment_config(sweep.run(name).config))
     plan = _Plan(sweep, out, sources)
     total, done = len(sweep.runs), plan.finished_earlier
     plan.write_summary()
@@ -754,44 +762,87 @@ REUSED_ENTRIES = ("config.toml", "metrics.json", "steps.jsonl", "plots")
 REUSED_FILE = "reused_from.txt"
 
 
-def _reuse_finished(sweep: Sweep, out: Path, folders: Sequence[Path]) -> dict[str, Path]:
-    """Copy into ``out`` the record of every run not started there whose config equals a finished run's in ``folders``.
+def _finished_twins(sweep: Sweep, out: Path, folders: Sequence[Path]) -> dict[str, Path]:
+    """The runs not started in ``out`` whose config equals a finished run's in ``folders``: name -> that run.
 
     A twin is a run directory there with a ``metrics.json`` whose recorded config, read as this
     code reads it (:func:`~raem_jax.experiment.load_run_config`, its file left as it is), dumps to
-    the run's config text. The copy is written beside the run's directory and renamed into place,
-    so a run directory is whole or absent. **Returns:** run name -> the twin it was copied from.
+    the run's config text; the first found, folders in the order given.
     """
     from .experiment import load_run_config, rundir
 
-    pending = {dump_experiment_config(r.config): r for r in sweep.runs if not (out / r.name).exists()}
-    reused: dict[str, Path] = {}
-    if not pending:
-        return reused
-    for folder in folders:
+    pending = {dump_experiment_config(r.config): r.name for r in sweep.runs if not (out / r.name).exists()}
+    twins: dict[str, Path] = {}
+    for folder in folders if pending else ():
         for run_dir in sorted(p for p in folder.iterdir() if (p / rundir.METRICS_FILE).is_file()):
             try:
                 text = dump_experiment_config(load_run_config(run_dir / rundir.CONFIG_FILE))
                 rundir.read_metrics(run_dir)
             except (OSError, ValueError, rundir.RunDirError):  # a record this code cannot read is no twin
                 continue
-            run = pending.pop(text, None)
-            if run is None:
-                continue
-            tmp = out / f".{run.name}.reuse"
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
-            for entry in REUSED_ENTRIES:
-                src = run_dir / entry
-                if src.is_dir():
-                    shutil.copytree(src, tmp / entry)
-                elif src.is_file():
-                    shutil.copy2(src, tmp / entry)
-            atomic_write_text(tmp / rundir.CONFIG_FILE, text)  # the record in today's form, as the run would write it
-            atomic_write_text(tmp / REUSED_FILE, f"{run_dir}\n")
-            tmp.rename(out / run.name)
-            reused[run.name] = run_dir
-    return reused
+            if text in pending:
+                twins[pending.pop(text)] = run_dir
+    return twins
+
+
+def _reuse(twin: Path, run_dir: Path, config_text: str) -> None:
+    """Copy ``twin``'s record (:data:`REUSED_ENTRIES`) into ``run_dir``, written beside it and renamed into
+    place so that a run directory is whole or absent; ``config.toml`` in today's form, as the run would write it."""
+    from .experiment import rundir
+
+    tmp = run_dir.with_name(f".{run_dir.name}.reuse")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for entry in REUSED_ENTRIES:
+        src = twin / entry
+        if src.is_dir():
+            shutil.copytree(src, tmp / entry)
+        elif src.is_file():
+            shutil.copy2(src, tmp / entry)
+    atomic_write_text(tmp / rundir.CONFIG_FILE, config_text)
+    atomic_write_text(tmp / REUSED_FILE, f"{twin}\n")
+    tmp.rename(run_dir)
+
+
+def plan_sweep(sweep: Sweep | str | os.PathLike, out_dir, *, stage1_from: str | os.PathLike | Sequence[str | os.PathLike] = ()) -> list[dict]:
+    """What :func:`run_sweep` would do with these arguments now, without running or writing anything.
+
+    **Arguments:** as :func:`run_sweep`'s.
+
+    **Returns:** One row per run, in the sweep's order: ``run``, ``scene``, ``policy``, ``seed``,
+    ``action`` and ``source``. Actions: ``finished`` (finished earlier: skipped), ``reuse`` (copied
+    from ``source``, another folder's finished run of the same config), ``stage 2`` (starts stage 2
+    from ``source``'s stage 1: a run name of this sweep, or another folder's run directory) and
+    ``full`` (runs stage 1 too, for its group). As planned: should a ``full`` run fail before its
+    stage 1 is done, the sweep runs the group's next run in full instead.
+    """
+    sweep = load_sweep(sweep) if not isinstance(sweep, Sweep) else sweep
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"output {out} exists and is not a directory")
+    folders = _stage1_folders(stage1_from, out)
+    twins = _finished_twins(sweep, out, folders) if folders else {}
+    plan = _Plan(sweep, out, folders, upgrade=False)
+    action: dict[str, tuple[str, str | None]] = {}
+    for key, members in plan.groups.items():
+        src = plan.source[key]
+        pending = [m for m in plan.pending(members) if m.name not in twins]
+        if src is None and pending:
+            src = pending[0].name
+            action[src] = ("full", None)
+        for m in pending:
+            action.setdefault(m.name, ("stage 2", str(src)))
+    rows = []
+    for r in sweep.runs:
+        row = plan.rows[r.name]
+        if r.name in twins:
+            what = ("reuse", str(twins[r.name]))
+        elif row["status"] in ("skipped", "reused"):
+            what = ("finished", row["stage1_from"])
+        else:
+            what = action[r.name]
+        rows.append({k: row[k] for k in ("run", "scene", "policy", "seed")} | {"action": what[0], "source": what[1]})
+    return rows
 
 
 def _checked(sweep, backend: str, jobs, address, executor) -> Sweep:
@@ -814,8 +865,8 @@ def _checked(sweep, backend: str, jobs, address, executor) -> Sweep:
 class _Plan:
     """What a sweep has to do: each run's config text and summary row, the finished runs, the stage-1 groups."""
 
-    def __init__(self, sweep: Sweep, out: Path, stage1_folders: Sequence[Path] = ()):
-        self.sweep, self.out, self.t0 = sweep, out, time.perf_counter()
+    def __init__(self, sweep: Sweep, out: Path, stage1_folders: Sequence[Path] = (), upgrade: bool = True):
+        self.sweep, self.out, self.t0, self.upgrade = sweep, out, time.perf_counter(), upgrade
         self.texts = {r.name: dump_experiment_config(r.config) for r in sweep.runs}
         self.rows = {
             r.name: {"run": r.name, "status": "pending", "scene": r.config.scene.name or Path(r.config.scene.mesh).stem,
@@ -823,7 +874,7 @@ class _Plan:
             for r in sweep.runs
         }  # fmt: skip
         for r in sweep.runs:
-            m = _finished(out / r.name, r.config, self.texts[r.name])
+            m = _finished(out / r.name, r.config, self.texts[r.name], upgrade)
             if m is not None:
                 self.rows[r.name].update(status="skipped", **_metrics_fields(m), wall_s=(m.wall_s or {}).get("run"))
                 with contextlib.suppress(OSError):  # a record copied from another folder's run says which
@@ -851,7 +902,7 @@ class _Plan:
         return sum(row["status"] in ("skipped", "reused") for row in self.rows.values())
 
     def has_stage1(self, run: SweepRun) -> bool:
-        return _has_stage1(self.out / run.name, run.config, self.texts[run.name])
+        return _has_stage1(self.out / run.name, run.config, self.texts[run.name], self.upgrade)
 
     def pending(self, members: Sequence[SweepRun]) -> list[SweepRun]:
         return [m for m in members if self.rows[m.name]["status"] == "pending"]

@@ -312,7 +312,13 @@ def test_a_run_equal_to_another_folders_finished_run_is_reused(two_runs, pool, t
     path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["raem_fisherrf", "uniform_radius"]\n')
     seen, other = [], tmp_path / "other"
     (other / "policy=uniform_radius").mkdir(parents=True)  # a run directory already there is never replaced
+    from raem_jax.sweep import plan_sweep
+
+    planned = plan_sweep(path, other, stage1_from=out)
     rows = run_sweep(path, other, executor=pool, stage1_from=out, progress=lambda *a: seen.append(a[2]))
+    # what the dry run said is what the sweep did
+    assert [(p["action"], p["source"]) for p in planned] == [("reuse", r["stage1_from"]) if r["status"] == "reused" else
+                                                             ("stage 2", r["stage1_from"]) for r in rows]  # fmt: skip
     assert [(r["run"], r["status"], r["stage1_from"]) for r in rows] == [
         ("policy=raem_fisherrf", "reused", str(twin.absolute())), ("policy=uniform_radius", "ok", str((out / "policy=fisherrf").absolute()))]
     assert "1 reused from it" in seen[0] and seen[0].startswith("2 runs, 1 finished earlier")
@@ -333,6 +339,28 @@ def test_a_run_equal_to_another_folders_finished_run_is_reused(two_runs, pool, t
     alone = run_sweep(_write(tmp_path / "sw2", 'base = "micro.toml"\n[set]\n"policy.raem_fisherrf.beta1" = 0.25\n'
                                                '[grid]\n"policy.name" = ["raem_fisherrf"]\n'), tmp_path / "other2", executor=pool, stage1_from=out)
     assert [(r["status"], r["stage1_from"]) for r in alone] == [("ok", str((out / "policy=fisherrf").absolute()))]
+
+
+def test_plan_sweep_says_what_a_run_would_do_and_writes_nothing(two_runs, tmp_path, capsys):
+    from raem_jax.sweep import plan_sweep
+
+    path, out, _, _ = two_runs
+    a, b = "policy=fisherrf", "policy=raem_fisherrf"
+    before = sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*"))
+    assert [(r["run"], r["action"], r["source"]) for r in plan_sweep(path, out)] == [(a, "finished", None), (b, "finished", None)]
+    fresh = tmp_path / "fresh"
+    rows = plan_sweep(path, fresh)
+    assert [(r["run"], r["action"], r["source"]) for r in rows] == [(a, "full", None), (b, "stage 2", a)]
+    assert (rows[0]["scene"], rows[0]["policy"], rows[0]["seed"]) == ("default", "fisherrf", 0)
+    # another folder: a run of the same config there is copied, a group with a stage 1 there starts from it
+    other = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["raem_fisherrf", "uniform_radius"]\n')
+    rows = plan_sweep(other, fresh, stage1_from=out)
+    assert [(r["action"], r["source"]) for r in rows] == [("reuse", str((out / b).absolute())), ("stage 2", str((out / a).absolute()))]
+    assert not fresh.exists() and sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*")) == before
+    assert cli.main(["sweep", str(path), "--out", str(fresh), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert f"{b}  stage 2  {a}" in text and "2 runs into" in text and "1 to run in full" in text and "nothing was run" in text
+    assert not fresh.exists()
 
 
 def test_cli_sweep_on_a_finished_sweep(two_runs, capsys):
