@@ -791,17 +791,21 @@ def _reuse(twin: Path, run_dir: Path, config_text: str) -> None:
     from .experiment import rundir
 
     tmp = run_dir.with_name(f".{run_dir.name}.reuse")
-    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(tmp, ignore_errors=True)  # left by a copy that was killed: the run directory was never made
     tmp.mkdir(parents=True)
-    for entry in REUSED_ENTRIES:
-        src = twin / entry
-        if src.is_dir():
-            shutil.copytree(src, tmp / entry)
-        elif src.is_file():
-            shutil.copy2(src, tmp / entry)
-    atomic_write_text(tmp / rundir.CONFIG_FILE, config_text)
-    atomic_write_text(tmp / REUSED_FILE, f"{twin}\n")
-    tmp.rename(run_dir)
+    try:
+        for entry in REUSED_ENTRIES:
+            src = twin / entry
+            if src.is_dir():
+                shutil.copytree(src, tmp / entry)
+            elif src.is_file():
+                shutil.copy2(src, tmp / entry)
+        atomic_write_text(tmp / rundir.CONFIG_FILE, config_text)
+        atomic_write_text(tmp / REUSED_FILE, f"{twin}\n")
+        tmp.rename(run_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def plan_sweep(sweep: Sweep | str | os.PathLike, out_dir, *, stage1_from: str | os.PathLike | Sequence[str | os.PathLike] = ()) -> list[dict]:

@@ -341,6 +341,19 @@ def test_a_run_equal_to_another_folders_finished_run_is_reused(two_runs, pool, t
     assert [(r["status"], r["stage1_from"]) for r in alone] == [("ok", str((out / "policy=fisherrf").absolute()))]
 
 
+def test_a_copy_that_fails_leaves_no_run_directory(two_runs, pool, tmp_path, monkeypatch):
+    _, out, _, _ = two_runs
+    path = _write(tmp_path / "sw", 'base = "micro.toml"\n[grid]\n"policy.name" = ["raem_fisherrf"]\n')
+
+    def disk_full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(sweep_mod.shutil, "copy2", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        run_sweep(path, tmp_path / "other", executor=pool, stage1_from=out)
+    assert list((tmp_path / "other").iterdir()) == []  # neither the run directory nor the half-made copy
+
+
 def test_plan_sweep_says_what_a_run_would_do_and_writes_nothing(two_runs, tmp_path, capsys):
     from raem_jax.sweep import plan_sweep
 
