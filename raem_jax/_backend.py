@@ -18,9 +18,10 @@ fast path                  what it does                        plain version
 
 JAX never writes a program with a host callback to its persistent compilation cache, so on the
 CPU the renderer's, the mapping step's and the Fisher passes' programs are compiled afresh in every
-process. ``RAEM_HOST_SORT=0`` in the environment (read once, at import) makes :func:`sort_keys` the
-plain sort everywhere: every program is then cacheable, for work that compiles more than it
-computes (the test suite, short runs in many processes); the results are the same (integer keys).
+process. ``RAEM_HOST_SORT=0`` in the environment (read once, at import; :func:`use_host_sort` at run
+time) makes :func:`sort_keys` the plain sort everywhere: every program is then cacheable, for work
+that compiles more than it computes (the test suite, a sweep's runs, which share one cache); the
+results are the same (integer keys).
 
 The Fisher diagonal's two strips per view (``raem_jax.fisher._views.strips``) is the one fast
 path that needs a camera, so it lives there, beside its plain whole-view version.
@@ -40,7 +41,10 @@ from jax.interpreters import batching, mlir
 
 from ._checks import is_traced
 
-__all__ = ["HOST_SORT", "host_sort_p", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_host", "sort_keys_plain", "spatial_argsort", "spatial_argsort_plain"]
+__all__ = [
+    "HOST_SORT", "host_sort_p", "rounding_zero", "run_chunks", "sort_keys", "sort_keys_host", "sort_keys_plain", "spatial_argsort",
+    "spatial_argsort_plain", "use_host_sort",
+]
 
 
 # ---------------------------------------------------------------------------------- sorting
@@ -83,6 +87,16 @@ def _host_sort_setting(value: str) -> bool:
 
 #: Whether :func:`sort_keys` takes the host sort on the CPU backend (``RAEM_HOST_SORT``, read at import).
 HOST_SORT = _host_sort_setting(os.environ.get("RAEM_HOST_SORT", "1"))
+
+
+def use_host_sort(on: bool) -> None:
+    """Set :data:`HOST_SORT` for what this process traces from now on (``RAEM_HOST_SORT`` at run time).
+
+    For a process that has traced nothing yet, such as a fresh sweep worker: a function traced
+    earlier keeps the sort it was traced with (either gives the same results).
+    """
+    global HOST_SORT
+    HOST_SORT = bool(on)
 
 
 def sort_keys_plain(keys):

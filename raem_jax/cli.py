@@ -8,7 +8,7 @@
   both and the RaEM mask size at each stage-2 step. ``raem demo --toy`` prints the risk table of
   a few dozen hand-placed Gaussians (no rendering, no fitting).
 - ``raem sweep SWEEP [--out DIR] [--backend local|ray] [--address ...] [--jobs N] [--stage1-from DIR]
-  [--no-compile-cache] [--no-pin-cpus] [--dry-run]`` runs a sweep file (``--dry-run``: says what it would run)
+  [--no-compile-cache] [--no-pin-cpus] [--host-sort] [--dry-run]`` runs a sweep file (``--dry-run``: says what it would run)
   (:mod:`raem_jax.sweep`); ``raem report DIR ... [--out DIR]`` writes its tables and plots
   (:mod:`raem_jax.report`).
 - ``raem view RUN_DIR [OTHER_RUN_DIR] [--port N] [--host H]`` shows a finished run, or two sharing
@@ -348,7 +348,7 @@ def _sweep(args: argparse.Namespace) -> int:
     try:
         rows = run_sweep(sweep, out, backend=args.backend, jobs=args.jobs, address=args.address, force=args.force,
                          compile_cache=not args.no_compile_cache, stage1_from=args.stage1_from,
-                         pin_cpus=not args.no_pin_cpus, progress=bar)
+                         pin_cpus=not args.no_pin_cpus, host_sort=True if args.host_sort else None, progress=bar)
     finally:
         bar.close()
     width = max(len(r["run"]) for r in rows)
@@ -508,6 +508,9 @@ def _parser() -> argparse.ArgumentParser:
                        help="another sweep's output folder (repeatable): a stage-1 group with no stage 1 in --out "
                        "starts from a finished one there (same scene, capture, protocol, mapping, seed, stage-1 policy), and "
                        "a run whose config equals a finished run's there is copied from it instead of run")
+    sweep.add_argument("--host-sort", action="store_true",
+                       help="keep the CPU's host sort in the workers (default: the plain sort while they share a compilation "
+                       "cache, whose programs the cache keeps; the same results)")
     sweep.add_argument("--dry-run", action="store_true",
                        help="print what each run would do (finished, reuse, full, stage 2) and from which source; run and write nothing")
     sweep.add_argument("--no-pin-cpus", action="store_true",

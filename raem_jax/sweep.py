@@ -56,7 +56,9 @@ The runs of a sweep share their array shapes, so they share compiled code: the s
 where it has set one (``JAX_COMPILATION_CACHE_DIR`` or ``jax_compilation_cache_dir``), so that a run
 compiles only what no earlier run of the sweep, or of an earlier sweep into the same folder, has
 compiled. A cached
-executable is the one the compiler made, so the metrics stay bitwise the same.
+executable is the one the compiler made, so the metrics stay bitwise the same. On the CPU the
+workers then take the plain sort (``host_sort``): the host sort's callback would keep the large
+programs out of the cache.
 """
 
 from __future__ import annotations
@@ -275,7 +277,8 @@ def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
 
     ``task``: ``name``, ``config`` (TOML text), ``out``, ``stage1_from`` (a path or None), ``force``,
     ``x64`` (the caller's ``jax_enable_x64``, or None), ``compile_cache`` (the persistent compilation
-    cache's folder, or None: this process's own setting); ``progress``: the run's progress callback.
+    cache's folder, or None: this process's own setting), ``host_sort`` (the CPU sort,
+    :func:`~raem_jax._backend.use_host_sort`, or None: this process's own); ``progress``: the run's progress callback.
     Returns the summary row's run fields, or ``status = "failed"`` with ``error`` (one line) and
     ``traceback``.
     """
@@ -287,6 +290,10 @@ def _execute(task: dict, progress: Callable[..., None] | None = None) -> dict:
             jax.config.update("jax_enable_x64", bool(task["x64"]))
         if task.get("compile_cache"):
             _use_compile_cache(task["compile_cache"])
+        if task.get("host_sort") is not None:
+            from . import _backend
+
+            _backend.use_host_sort(task["host_sort"])
         config = load_experiment_config(tomllib.loads(task["config"]))
         results = run_experiment(config, task["out"], force=task["force"], stage1_from=task["stage1_from"], progress=progress)
         return {"status": "ok", **_metrics_fields(results.metrics), "wall_s": time.perf_counter() - t0}
@@ -308,6 +315,14 @@ def _cache_folder(compile_cache: bool | str | os.PathLike, out_dir, configured: 
     if compile_cache is True:
         return Path(configured) if configured else Path(out_dir) / COMPILE_CACHE_DIR
     return Path(compile_cache)
+
+
+def _workers_sort(host_sort: bool | None, cache: str | None) -> bool | None:
+    """The ``host_sort`` a sweep's tasks carry: as given, else the plain sort (False) where the workers
+    keep a compilation cache (``cache``), else None (each worker's own setting)."""
+    if host_sort is not None:
+        return bool(host_sort)
+    return False if cache is not None else None
 
 
 def _configured_cache() -> str | None:
@@ -631,6 +646,7 @@ def run_sweep(
     compile_cache: bool | str | os.PathLike = True,
     stage1_from: str | os.PathLike | Sequence[str | os.PathLike] = (),
     pin_cpus: bool = True,
+    host_sort: bool | None = None,
     progress: Callable[..., None] | None = None,
 ) -> list[dict]:
     """Run every run of ``sweep`` into ``out_dir/<run name>/``, skipping finished runs.
@@ -661,6 +677,12 @@ def run_sweep(
       worker runs on its own share of the CPUs this process may use, and on all of them while
       fewer are (``os.sched_setaffinity``, where the platform has it and there are at least
       ``jobs`` CPUs; :class:`_LocalBackend`). It changes no result, only how the runs share the cores.
+    - ``host_sort``: the sweep's own workers' sort on the CPU (:mod:`raem_jax._backend`): True the
+      host sort, False the plain sort; None (the default) the plain sort where the workers keep a
+      compilation cache, else their own setting. The host sort runs faster but keeps the large
+      programs out of the cache, so every run compiles them again; a sweep's stage-2 runs finish
+      sooner with the plain sort and a warm cache (``benchmarks/bench_sweep_sort.py``). Either
+      gives the same results.
     - ``progress``: called as ``progress(done, total, phase)`` once before the first run and after each run.
 
     **Returns:** One row per run, in the sweep's order, as in ``sweep.json``: ``run``, ``status`` (``ok``,
@@ -675,6 +697,8 @@ def run_sweep(
         raise SweepError(f"compile_cache must be True, False or a folder, got {compile_cache!r}")
     if executor is not None and not isinstance(compile_cache, bool):
         raise SweepError("compile_cache applies to the sweep's own workers, not to a given executor")
+    if executor is not None and host_sort is not None:
+        raise SweepError("host_sort applies to the sweep's own workers, not to a given executor")
     if not isinstance(compile_cache, bool) and Path(compile_cache).exists() and not Path(compile_cache).is_dir():
         raise SweepError(f"compile_cache {compile_cache} exists and is not a directory")
     out = Path(out_dir)
@@ -700,8 +724,9 @@ def run_sweep(
     if compile_cache is not False and executor is None:
         cache = str(_cache_folder(compile_cache, out, _configured_cache()).resolve())
     be = _LocalBackend(jobs, executor, pin_cpus) if backend == "local" else _RayBackend(address)
+    settings = {"x64": x64, "compile_cache": cache, "host_sort": _workers_sort(host_sort, cache)}
     with _terminate_as_interrupt():
-        _schedule(plan, be, jobs, force, {"x64": x64, "compile_cache": cache}, progress)
+        _schedule(plan, be, jobs, force, settings, progress)
     plan.write_summary()
     return plan.ordered_rows()
 
@@ -930,7 +955,7 @@ def _schedule(plan: _Plan, be, jobs: int, force: bool, settings: dict, progress)
     The first run of a group without a stage-1 source runs alone; once it has finished stage 1 the
     group's other runs start from it, ahead of later groups' runs (so that a sweep stopped part
     way holds whole groups). Interrupted, it stops the running runs (they resume on a rerun).
-    ``settings``: the workers' JAX settings (``x64``, ``compile_cache``) that every task carries.
+    ``settings``: the workers' JAX settings (``x64``, ``compile_cache``, ``host_sort``) that every task carries.
     """
     out, rows, texts = plan.out, plan.rows, plan.texts
     total, done = len(plan.sweep.runs), plan.finished_earlier

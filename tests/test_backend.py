@@ -24,6 +24,17 @@ def test_sort_keys_takes_the_path_that_host_sort_names(monkeypatch, host):
     np.testing.assert_array_equal(lowered.compile()(keys), np.sort(keys, axis=-1))
 
 
+@pytest.mark.parametrize("host", [True, False])
+def test_use_host_sort_sets_the_path_of_what_is_traced_next(monkeypatch, host):
+    """``use_host_sort``: a sweep worker's sort, set at run time before it traces anything."""
+    monkeypatch.setattr(_backend, "HOST_SORT", not host)  # restored afterwards
+    _backend.use_host_sort(host)
+    assert _backend.HOST_SORT is host
+    keys = np.random.default_rng(3).integers(0, 2**32 - 1, (2, 77), dtype=np.uint32)
+    lowered = jax.jit(lambda k: _backend.sort_keys(k)).lower(keys)
+    assert ("python_cpu_callback" in lowered.as_text()) == (host and jax.default_backend() == "cpu")
+
+
 @pytest.mark.parametrize("value, want", [("1", True), ("0", False), ("yes", None), ("", None)])
 def test_host_sort_setting_is_1_or_0(value, want):
     if want is None:

@@ -432,6 +432,32 @@ def test_the_sweeps_cache_folder(given, configured, want):
     assert sweep_mod._cache_folder(given, Path("out"), configured) == Path(want)
 
 
+@pytest.mark.parametrize("host_sort, cache, want", [(None, "/c", False), (None, None, None), (True, "/c", True), (False, None, False)])
+def test_the_workers_sort(host_sort, cache, want):
+    """The plain sort where the workers keep a compilation cache (its programs are cacheable), else as given or their own."""
+    assert sweep_mod._workers_sort(host_sort, cache) is want
+
+
+@pytest.mark.parametrize("host_sort", [True, False])
+def test_a_task_sets_its_workers_sort_before_it_runs(monkeypatch, host_sort):
+    from raem_jax import _backend
+
+    monkeypatch.setattr(_backend, "HOST_SORT", not host_sort)
+    row = sweep_mod._execute({"name": "x", "config": "[scene]\nname = 1\n", "out": "/nonexistent", "stage1_from": None,
+                              "force": False, "host_sort": host_sort})  # fmt: skip
+    assert row["status"] == "failed" and "scene" in row["error"]  # the config is bad, but the sort was set first
+    assert _backend.HOST_SORT is host_sort
+    monkeypatch.setattr(_backend, "HOST_SORT", not host_sort)
+    sweep_mod._execute({"name": "x", "config": "[scene]\nname = 1\n", "out": "/nonexistent", "stage1_from": None, "force": False})
+    assert _backend.HOST_SORT is (not host_sort)  # no setting: the worker keeps its own
+
+
+def test_host_sort_is_for_the_sweeps_own_workers(tmp_path, pool):
+    path = _write(tmp_path / "sw", TWO_RUNS)
+    with pytest.raises(SweepError, match="host_sort applies to the sweep's own workers"):
+        run_sweep(path, tmp_path / "out", executor=pool, host_sort=True)
+
+
 def test_the_sweep_takes_this_processs_cache_folder():
     """Where this process has set JAX's cache folder (the suite does, ``conftest.py``), a sweep's default is that folder."""
     import jax
@@ -496,8 +522,9 @@ def test_cli_sweep_help_and_errors(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("flags, kwargs", [([], {"pin_cpus": True, "compile_cache": True}),
-                                           (["--no-pin-cpus", "--no-compile-cache"], {"pin_cpus": False, "compile_cache": False})])
+@pytest.mark.parametrize("flags, kwargs", [([], {"pin_cpus": True, "compile_cache": True, "host_sort": None}),
+                                           (["--no-pin-cpus", "--no-compile-cache", "--host-sort"],
+                                            {"pin_cpus": False, "compile_cache": False, "host_sort": True})])
 def test_cli_sweep_passes_its_pool_settings(tmp_path, monkeypatch, capsys, flags, kwargs):
     seen = {}
     monkeypatch.setattr(sweep_mod, "run_sweep", lambda sweep, out, **kw: seen.update(kw) or [{"run": "x", "status": "ok"}])
@@ -538,7 +565,7 @@ def test_schedule_is_a_dag_of_stage1_groups(tmp_path, monkeypatch):
             running[0] += 1
             running[1] = max(running)
             log.append(("start", task["name"], task["stage1_from"]))
-        time.sleep(0.2)
+        time.sleep(1.0 if task["name"] == "seed=1,policy=uniform_radius" else 0.2)  # it ends last, alone, whatever the order
         d = Path(task["out"])
         failed = task["name"] == "seed=0,policy=fisherrf"
         if not failed:
