@@ -1,6 +1,6 @@
 """Candidate poses: positions in free space, random headings with the content rule, the anchored rule."""
 
-import hashlib
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -68,21 +68,20 @@ def test_candidates_near_point_with_jax_key(scene, aim):
 
 
 # Cameras of the anchored rule as the code before the random headings gave them (commit eb34776; n = 20, 32 x 32,
-# float64): sha256 of the stacked w2c bytes. The anchored rule must keep reproducing them.
-RECORDED = [
-    ("default", "path", 3, "a7d29fda806171c7"),
-    ("default", (2.0, 2.0, 1.0), 5, "ea66452a2be6b8f3"),
-    ("office", "path", 0, "33a22a77c0269ba7"),
-    ("office", (4.0, 3.0, 1.0), 11, "a905978a05ffe1e2"),
-]
+# float64), saved by that commit's code. The anchored rule must keep reproducing them, to float64 rounding: the
+# last bits of NumPy's vectorized trigonometry differ across CPUs (their SIMD paths), so a hash of the bytes did not
+# hold from one machine to the next.
+RECORDED = [("default", "path", 3), ("default", (2.0, 2.0, 1.0), 5), ("office", "path", 0), ("office", (4.0, 3.0, 1.0), 11)]
+ANCHOR_CAMERAS = Path(__file__).parent / "data" / "anchor_cameras_eb34776.npz"
 
 
-@pytest.mark.parametrize("name,around,seed,digest", RECORDED)
-def test_anchor_rule_reproduces_recorded_cameras(name, around, seed, digest):
+@pytest.mark.parametrize("name,around,seed", RECORDED)
+def test_anchor_rule_reproduces_recorded_cameras(name, around, seed):
     cams = sample_candidate_cameras(scenes.procedural(name), 20, around=around, seed=seed, width=32, height=32, aim="anchor")
     w2c = np.asarray(cams.w2c)
     assert w2c.dtype == np.float64
-    assert hashlib.sha256(w2c.tobytes()).hexdigest()[:16] == digest
+    with np.load(ANCHOR_CAMERAS) as recorded:
+        np.testing.assert_allclose(w2c, recorded[f"{name}-{seed}"], rtol=0, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- random headings
