@@ -42,7 +42,7 @@ def main() -> None:
                         help="the workers' sort on the CPU: the host-sort fast path (default) or the plain sort (RAEM_HOST_SORT=0)")
     parser.add_argument("--out", help="working folder (default: a temporary one)")
     args = parser.parse_args()
-    os.environ["RAEM_HOST_SORT"] = "1" if args.sort == "host" else "0"  # read by the spawn workers at import
+    os.environ["RAEM_HOST_SORT"] = "1" if args.sort == "host" else "0"  # the workers' sort; run_sweep's host_sort sets it too
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_sweep_cache_"))
     root.mkdir(parents=True, exist_ok=True)
     sweep = root / "one.toml"
@@ -55,7 +55,7 @@ def main() -> None:
     base, before = None, 0
     w2 = set()
     for mode, setting in (("no cache", False), ("cold cache", cache), ("warm cache", cache)):
-        (row,) = run_sweep(sweep, root / mode.replace(" ", "_"), jobs=1, compile_cache=setting)
+        (row,) = run_sweep(sweep, root / mode.replace(" ", "_"), jobs=1, compile_cache=setting, host_sort=args.sort == "host")
         if row["status"] != "ok":
             raise SystemExit(f"{mode}: the run {row['status']}: {row.get('error')}")
         wall = row["wall_s"]

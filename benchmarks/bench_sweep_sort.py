@@ -56,9 +56,9 @@ def main() -> None:
     print(f"{'mode':<18} {'run [s]':>8} " + " ".join(f"{p + ' [s]':>12}" for p in PHASES) + f" {'W2 mean':>20} {'cache files':>11}")
     walls, w2 = {}, set()
     for mode, sort, setting in (("host sort", "1", False), ("plain, cold cache", "0", cache), ("plain, warm cache", "0", cache)):
-        os.environ["RAEM_HOST_SORT"] = sort  # read by the spawn worker at import
+        os.environ["RAEM_HOST_SORT"] = sort  # the worker's sort at import; run_sweep's host_sort sets it as well
         out = root / mode.replace(" ", "_").replace(",", "")
-        (row,) = run_sweep(sweep, out, jobs=1, compile_cache=setting, stage1_from=[source])
+        (row,) = run_sweep(sweep, out, jobs=1, compile_cache=setting, stage1_from=[source], host_sort=sort == "1")
         if row["status"] != "ok":
             raise SystemExit(f"{mode}: the run {row['status']}: {row.get('error')}")
         wall = _metrics_wall(out / row["run"])
