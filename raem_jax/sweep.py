@@ -781,8 +781,8 @@ def _foreign_stage1(folders: Sequence[Path]) -> dict[str, Path]:
     return found
 
 
-#: What a reused run's directory receives from its twin (the small record; never maps, frames or state).
-REUSED_ENTRIES = ("config.toml", "metrics.json", "steps.jsonl", "plots")
+#: What a reused run's directory receives from its twin beside its ``config.toml`` (the small record; never maps, frames or state).
+REUSED_ENTRIES = ("metrics.json", "steps.jsonl", "plots")
 #: The file in a reused run's directory that names the run it was copied from.
 REUSED_FILE = "reused_from.txt"
 
@@ -811,8 +811,8 @@ def _finished_twins(sweep: Sweep, out: Path, folders: Sequence[Path]) -> dict[st
 
 
 def _reuse(twin: Path, run_dir: Path, config_text: str) -> None:
-    """Copy ``twin``'s record (:data:`REUSED_ENTRIES`) into ``run_dir``, written beside it and renamed into
-    place so that a run directory is whole or absent; ``config.toml`` in today's form, as the run would write it."""
+    """Copy ``twin``'s record (:data:`REUSED_ENTRIES`) into ``run_dir`` with ``config_text`` as its ``config.toml``
+    (today's form, as the run would write it), made beside it and renamed into place so that a run directory is whole or absent."""
     from .experiment import rundir
 
     tmp = run_dir.with_name(f".{run_dir.name}.reuse")

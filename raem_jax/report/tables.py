@@ -329,6 +329,14 @@ def _aim(run: ReportRun) -> str:
     return f"{aim['stage1']} / {aim['stage2']}"
 
 
+def _stage2_runs(runs: Sequence[ReportRun]) -> tuple[list[ReportRun], list[str]]:
+    """The usable runs that recorded a stage 1 (a W2 after it), and their columns in order (diagnostics last)."""
+    ok, _ = usable_runs(runs)
+    ok = [r for r in ok if r.metrics.w2_mean_after_stage1 is not None]
+    columns = sorted(dict.fromkeys(r.column for r in ok), key=lambda c: _diagnostic(next(r.policy for r in ok if r.column == c)))
+    return ok, columns
+
+
 def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
     """What stage 2 did per column, every scene pooled, with the share of the oracle's gain.
 
@@ -348,9 +356,7 @@ def stage2_table(runs: Sequence[ReportRun]) -> list[dict]:
     such waypoints are left out of that class), ``by_scene`` (scene -> :func:`mean_ci` of the final W2), ``against``: for each of :data:`STAGE2_BASELINES` that ran, the :func:`paired_comparison` of its
     final W2 with this column's over their common scene-seeds (positive: this column lower).
     """
-    ok, _ = usable_runs(runs)
-    ok = [r for r in ok if r.metrics.w2_mean_after_stage1 is not None]
-    columns = sorted(dict.fromkeys(r.column for r in ok), key=lambda c: _diagnostic(next(r.policy for r in ok if r.column == c)))
+    ok, columns = _stage2_runs(runs)
     oracle = {}
     for r in ok:
         if _diagnostic(r.policy):
@@ -402,9 +408,7 @@ def per_run_table(runs: Sequence[ReportRun]) -> dict:
     None without that run) and ``seen`` (how many of each step's candidates saw its mask; None
     entries for an empty mask).
     """
-    ok, _ = usable_runs(runs)
-    ok = [r for r in ok if r.metrics.w2_mean_after_stage1 is not None]
-    columns = sorted(dict.fromkeys(r.column for r in ok), key=lambda c: _diagnostic(next(r.policy for r in ok if r.column == c)))
+    ok, columns = _stage2_runs(runs)
     raem = raem_column(ok, "raem_fisherrf")
     order = {s: i for i, s in enumerate(scenes_of(ok))}
     by: dict[tuple, list[ReportRun]] = {}
