@@ -12,7 +12,9 @@ from raem_jax._backend import sort_keys_host, sort_keys_plain
 from raem_jax.rendering import (
     ALPHA_MIN,
     RenderOutput,
+    _traversal,
     bin_tiles,
+    composite,
     depth_order,
     pair_capacity,
     project,
@@ -332,6 +334,45 @@ def test_vjp_matches_autodiff_of_dense_reference():
     def dense_loss(g):
         out = dense_image(g, cam)
         return _loss(RenderOutput(out[..., :3], out[..., 3], out[..., 4], jnp.int32(0)), wr, wd, ws)
+
+    ref = jax.jit(jax.grad(dense_loss))(g)
+    for name in ("means", "log_scales", "logit_opacities", "rgb"):
+        a, b = np.asarray(getattr(got, name)), np.asarray(getattr(ref, name))
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max(), err_msg=name)
+
+
+@pytest.mark.parametrize("block_pixels,n_blocks", [(64, 15), (128, 8), (8192, 1)])
+def test_blocks_of_tiles_change_no_pixel_and_no_gradient(monkeypatch, block_pixels, n_blocks):
+    """However the traversals group tiles into blocks (one tile each, pairs with a padded last
+    block, all in one), the image is bitwise the same and the VJP matches the dense reference's
+    autodiff; only the order of a splat's per-tile sums can differ."""
+    rng = np.random.default_rng(5)
+    g = small(random_scene(rng, 40, sigma=(0.05, 0.3)))
+    cam = CAMERAS["rotated"](40, 24)  # 5 x 3 tiles of 8 x 8 pixels
+    wr = jnp.asarray(rng.normal(size=(24, 40, 3)))
+    wd = jnp.asarray(rng.normal(size=(24, 40)))
+    cap = pair_capacity(g, cam)
+
+    def image(g):  # traced anew at each call: the blocks follow BLOCK_PIXELS as it is then
+        proj = project(g, cam)
+        bins = bin_tiles(proj, cam.width, cam.height, cap)
+        feats = jnp.concatenate([g.rgb, proj.depth[:, None]], 1)
+        return composite(proj, feats, bins, cam.width, cam.height), bins
+
+    def loss(g):
+        img, _ = image(g)
+        return jnp.sum(wr * img[..., :3]) + jnp.sum(wd * img[..., 3])
+
+    before = np.asarray(jax.jit(lambda g: image(g)[0])(g))
+    monkeypatch.setattr(_traversal, "BLOCK_PIXELS", block_pixels)
+    bins = image(g)[1]
+    assert _traversal._blocks(bins, bins.count, g.dtype).start.shape[0] == n_blocks
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda g: image(g)[0])(g)), before)
+    got = jax.jit(jax.grad(loss))(g)
+
+    def dense_loss(g):
+        out = dense_image(g, cam)
+        return jnp.sum(wr * out[..., :3]) + jnp.sum(wd * out[..., 3])
 
     ref = jax.jit(jax.grad(dense_loss))(g)
     for name in ("means", "log_scales", "logit_opacities", "rgb"):

@@ -1,0 +1,96 @@
+"""The traversals' blocks of tiles (``rendering._traversal.BLOCK_PIXELS``): time against the slot-pixel work they do.
+
+    .venv/bin/python benchmarks/bench_blocks.py [--state STATE.mapper] [--sizes 8192 2048 1024] [--rounds 5]
+
+The traversals sort tiles by list length and run each block of about ``BLOCK_PIXELS`` pixels until
+its last pixel ends, so a block computes every slot for all its pixels, ended or not. For each block
+size this prints the slot-pixel evaluations of the forward pass as a multiple of the per-pixel
+minimum (every pixel stopped where its own list or transmittance ended), and the time of a
+forward render and of an L1 colour loss's value and gradient. Every size is compiled first (the
+constant is read when a function is traced), then the sizes run in turn, ``--rounds`` times, best
+of them: a ratio against the first size within one process. Maps: the 256 x 256 surface map of
+``common.surface_map`` and, with ``--state``, the last 4 captured views of a run's saved mapper.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import raem_jax.rendering._traversal as traversal
+from common import machine, surface_map
+from raem_jax.mapping import Mapper
+from raem_jax.rendering import bin_tiles, forward_traversal, pair_capacity, project, render, render_rgbd
+
+
+def block_work(g, cam, cap, block_pixels: int) -> float:
+    """Slot-pixel evaluations of the forward pass's blocks over the per-pixel minimum."""
+    proj = project(g, cam)
+    bins = bin_tiles(proj, cam.width, cam.height, cap)
+    _, trav, _ = forward_traversal(proj, jnp.concatenate([g.rgb, proj.depth[:, None]], 1), bins)
+    end, length = np.asarray(trav.end), np.asarray(trav.length)
+    n_tiles, q = end.shape
+    per_block = max(1, min(n_tiles, block_pixels // q))
+    stop = end.max(1)[np.argsort(-length, kind="stable")]
+    chunk = traversal.CHUNK
+    work = sum(per_block * q * -(-int(stop[b : b + per_block].max()) // chunk) * chunk for b in range(0, n_tiles, per_block))
+    return work / max(int(end.sum()), 1)
+
+
+def views_of(args):
+    g, cam = surface_map()
+    yield "surface map (4e5 Gaussians), 256 x 256, 1 view", g, [(cam, None)]
+    if args.state:
+        m = Mapper.restore(args.state)
+        yield f"{args.state}, last 4 views", m.gaussians, [(f.camera, f.rgb) for f in m.frames[-4:]]
+
+
+def target_of(cam, rgb):
+    if rgb is None:
+        return jnp.zeros((cam.height, cam.width, 3))
+    return jnp.asarray(np.asarray(rgb, np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--state", help="a run's saved mapper (state/step_NNN.mapper)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[8192, 2048, 1024])
+    ap.add_argument("--rounds", type=int, default=5)
+    args = ap.parse_args()
+    default = traversal.BLOCK_PIXELS
+    print(f"# {machine()}")
+    for name, g, views in views_of(args):
+        fns, work = {}, {}
+        for b in args.sizes:
+            traversal.BLOCK_PIXELS = b
+            fns[b] = []
+            for cam, rgb in views:
+                cap, tgt = pair_capacity(g, cam), target_of(cam, rgb)
+                fwd = jax.jit(lambda g, cam=cam, cap=cap: render(g, cam, pair_capacity=cap).rgb)
+                vg = jax.jit(jax.value_and_grad(lambda g, cam=cam, cap=cap, tgt=tgt: jnp.abs(render_rgbd(g, cam, pair_capacity=cap)[0] - tgt).sum()))
+                jax.block_until_ready((fwd(g), vg(g)))  # compile under this block size
+                fns[b].append((fwd, vg))
+            work[b] = np.mean([block_work(g, cam, pair_capacity(g, cam), b) for cam, _ in views])
+        traversal.BLOCK_PIXELS = default
+        best = {(b, k): np.inf for b in args.sizes for k in range(2)}
+        for _ in range(args.rounds):
+            for b in args.sizes:
+                for k in range(2):
+                    t = time.perf_counter()
+                    for f in fns[b]:
+                        jax.block_until_ready(f[k](g))
+                    best[b, k] = min(best[b, k], time.perf_counter() - t)
+        first = args.sizes[0]
+        print(f"\n## {name}\n")
+        print("| BLOCK_PIXELS | forward slot-pixel work / per-pixel minimum | forward [ms] | value and gradient [ms] | forward vs first | gradient vs first |")
+        print("|---|---|---|---|---|---|")
+        for b in args.sizes:
+            print(f"| {b} | {work[b]:.2f}x | {1e3 * best[b, 0]:.1f} | {1e3 * best[b, 1]:.1f} | {best[first, 0] / best[b, 0]:.2f}x | {best[first, 1] / best[b, 1]:.2f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
