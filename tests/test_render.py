@@ -357,17 +357,18 @@ def test_blocks_of_tiles_change_no_pixel_and_no_gradient(monkeypatch, block_pixe
         proj = project(g, cam)
         bins = bin_tiles(proj, cam.width, cam.height, cap)
         feats = jnp.concatenate([g.rgb, proj.depth[:, None]], 1)
-        return composite(proj, feats, bins, cam.width, cam.height), bins
+        return composite(proj, feats, bins, cam.width, cam.height)
 
     def loss(g):
-        img, _ = image(g)
+        img = image(g)
         return jnp.sum(wr * img[..., :3]) + jnp.sum(wd * img[..., 3])
 
-    before = np.asarray(jax.jit(lambda g: image(g)[0])(g))
+    before = np.asarray(jax.jit(image)(g))
+    assert before[..., :3].max() > 0.05  # the scene is in view
     monkeypatch.setattr(_traversal, "BLOCK_PIXELS", block_pixels)
-    bins = image(g)[1]
+    bins = bin_tiles(project(g, cam), cam.width, cam.height, cap)
     assert _traversal._blocks(bins, bins.count, g.dtype).start.shape[0] == n_blocks
-    np.testing.assert_array_equal(np.asarray(jax.jit(lambda g: image(g)[0])(g)), before)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda g: image(g))(g)), before)
     got = jax.jit(jax.grad(loss))(g)
 
     def dense_loss(g):
