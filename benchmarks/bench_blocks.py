@@ -7,7 +7,7 @@ its last pixel ends, so a block computes every slot for all its pixels, ended or
 size this prints the slot-pixel evaluations of the forward pass as a multiple of the per-pixel
 minimum (every pixel stopped where its own list or transmittance ended), and the time of a
 forward render and of an L1 colour loss's value and gradient. Every size is compiled first (the
-constant is read when a function is traced), then the sizes run in turn, ``--rounds`` times, best
+constant is read when a function is traced: the caches are cleared and each size compiled ahead of time), then the sizes run in turn, ``--rounds`` times, best
 of them: a ratio against the first size within one process. Maps: the 256 x 256 surface map of
 ``common.surface_map`` and, with ``--state``, the last 4 captured views of a run's saved mapper.
 """
@@ -27,12 +27,16 @@ from raem_jax.mapping import Mapper
 from raem_jax.rendering import bin_tiles, forward_traversal, pair_capacity, project, render, render_rgbd
 
 
-def block_work(g, cam, cap, block_pixels: int) -> float:
-    """Slot-pixel evaluations of the forward pass's blocks over the per-pixel minimum."""
+def list_ends(g, cam) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's end slot (t, q) and each tile's list length (t,) in one view's forward pass (no block size changes them)."""
     proj = project(g, cam)
-    bins = bin_tiles(proj, cam.width, cam.height, cap)
+    bins = bin_tiles(proj, cam.width, cam.height, pair_capacity(g, cam))
     _, trav, _ = forward_traversal(proj, jnp.concatenate([g.rgb, proj.depth[:, None]], 1), bins)
-    end, length = np.asarray(trav.end), np.asarray(trav.length)
+    return np.asarray(trav.end), np.asarray(trav.length)
+
+
+def block_work(end: np.ndarray, length: np.ndarray, block_pixels: int) -> float:
+    """Slot-pixel evaluations of the forward pass's blocks over the per-pixel minimum."""
     n_tiles, q = end.shape
     per_block = max(1, min(n_tiles, block_pixels // q))
     stop = end.max(1)[np.argsort(-length, kind="stable")]
@@ -65,16 +69,19 @@ def main() -> None:
     print(f"# {machine()}")
     for name, g, views in views_of(args):
         fns, work = {}, {}
+        lists = [list_ends(g, cam) for cam, _ in views]
         for b in args.sizes:
+            # The renderer's jitted pieces keep their traces across callers: clear them so that this
+            # size is traced, and compile ahead of time so that the timed programs stay this size's.
             traversal.BLOCK_PIXELS = b
+            jax.clear_caches()
             fns[b] = []
             for cam, rgb in views:
                 cap, tgt = pair_capacity(g, cam), target_of(cam, rgb)
-                fwd = jax.jit(lambda g, cam=cam, cap=cap: render(g, cam, pair_capacity=cap).rgb)
+                fwd = jax.jit(lambda g, cam=cam, cap=cap: render(g, cam, pair_capacity=cap).rgb).lower(g).compile()
                 vg = jax.jit(jax.value_and_grad(lambda g, cam=cam, cap=cap, tgt=tgt: jnp.abs(render_rgbd(g, cam, pair_capacity=cap)[0] - tgt).sum()))
-                jax.block_until_ready((fwd(g), vg(g)))  # compile under this block size
-                fns[b].append((fwd, vg))
-            work[b] = np.mean([block_work(g, cam, pair_capacity(g, cam), b) for cam, _ in views])
+                fns[b].append((fwd, vg.lower(g).compile()))
+            work[b] = np.mean([block_work(end, length, b) for end, length in lists])
         traversal.BLOCK_PIXELS = default
         best = {(b, k): np.inf for b in args.sizes for k in range(2)}
         for _ in range(args.rounds):
