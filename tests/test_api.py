@@ -12,7 +12,7 @@ import raem_jax
 
 FRONTS = ["raem_jax", "raem_jax.rendering", "raem_jax.risk", "raem_jax.fisher", "raem_jax.mapping", "raem_jax.scenes", "raem_jax.viewer"]
 #: Speed and memory settings: importable from the private modules beside the code they tune, never public.
-TUNING = {"FINE_TILE", "TILE", "CHUNK", "VJP_CHUNK", "BLOCK_PIXELS", "MIN_PAIR_CAPACITY", "MIN_CAPACITY", "DEFAULT_PAIRS_PER_SLOT",
+TUNING = {"FINE_TILE", "TILE", "CHUNK", "VJP_CHUNK", "BLOCKS", "BLOCK_PIXELS", "MIN_PAIR_CAPACITY", "MIN_CAPACITY", "DEFAULT_PAIRS_PER_SLOT",
           "DEFAULT_CHUNK", "CONCURRENT_CHUNKS", "FORWARD_CHUNK", "REVERSE_CHUNK", "SCORE_CHUNK"}  # fmt: skip
 
 

@@ -341,11 +341,11 @@ def test_vjp_matches_autodiff_of_dense_reference():
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max(), err_msg=name)
 
 
-@pytest.mark.parametrize("block_pixels,n_blocks", [(64, 15), (128, 8), (8192, 1)])
-def test_blocks_of_tiles_change_no_pixel_and_no_gradient(monkeypatch, block_pixels, n_blocks):
+@pytest.mark.parametrize("block_pixels,blocks,n_blocks", [(64, 16, 15), (128, 16, 8), (8192, 16, 1), (64, 4, 5)])
+def test_blocks_of_tiles_change_no_pixel_and_no_gradient(monkeypatch, block_pixels, blocks, n_blocks):
     """However the traversals group tiles into blocks (one tile each, pairs with a padded last
-    block, all in one), the image is bitwise the same and the VJP matches the dense reference's
-    autodiff; only the order of a splat's per-tile sums can differ."""
+    block, all in one, a quarter of the image each), the image is bitwise the same and the VJP
+    matches the dense reference's autodiff; only the order of a splat's per-tile sums can differ."""
     rng = np.random.default_rng(5)
     g = small(random_scene(rng, 40, sigma=(0.05, 0.3)))
     cam = CAMERAS["rotated"](40, 24)  # 5 x 3 tiles of 8 x 8 pixels
@@ -353,7 +353,7 @@ def test_blocks_of_tiles_change_no_pixel_and_no_gradient(monkeypatch, block_pixe
     wd = jnp.asarray(rng.normal(size=(24, 40)))
     cap = pair_capacity(g, cam)
 
-    def image(g):  # traced anew at each call: the blocks follow BLOCK_PIXELS as it is then
+    def image(g):  # traced anew at each call: the blocks follow BLOCK_PIXELS and BLOCKS as they are then
         proj = project(g, cam)
         bins = bin_tiles(proj, cam.width, cam.height, cap)
         feats = jnp.concatenate([g.rgb, proj.depth[:, None]], 1)
@@ -366,6 +366,7 @@ def test_blocks_of_tiles_change_no_pixel_and_no_gradient(monkeypatch, block_pixe
     before = np.asarray(jax.jit(image)(g))
     assert before[..., :3].max() > 0.05  # the scene is in view
     monkeypatch.setattr(_traversal, "BLOCK_PIXELS", block_pixels)
+    monkeypatch.setattr(_traversal, "BLOCKS", blocks)
     bins = bin_tiles(project(g, cam), cam.width, cam.height, cap)
     assert _traversal._blocks(bins, bins.count, g.dtype).start.shape[0] == n_blocks
     np.testing.assert_array_equal(np.asarray(jax.jit(lambda g: image(g))(g)), before)

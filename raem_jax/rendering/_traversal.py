@@ -22,11 +22,13 @@ from jaxtyping import Array, Bool, Float, Int
 from ._binning import ALPHA_MAX, ALPHA_MIN, TRANSMITTANCE_MIN, ProjectedGaussians, TileBins
 
 __all__ = [
+    "BLOCKS",
     "BLOCK_PIXELS",
     "CHUNK",
     "ForwardContext",
     "SlotContext",
     "Traversal",
+    "block_pixels",
     "forward_traversal",
     "reverse_traversal",
     "tiles_to_image",
@@ -34,9 +36,12 @@ __all__ = [
 
 #: Slots composited per iteration of the traversal loop (unrolled inside it).
 CHUNK = 16
-#: Pixels per block of tiles in the traversals: tiles are sorted by list length and processed in
-#: blocks of about this many pixels, each block's loop ending with its own longest list.
-BLOCK_PIXELS = 8192
+#: Blocks of tiles per image in the traversals: tiles are sorted by list length and processed in
+#: about this many blocks, each block's loop ending with its own longest list. More blocks waste
+#: fewer slot evaluations on ended pixels and pay the loop's per-iteration cost more often.
+BLOCKS = 16
+#: The smallest block in pixels, so that small images keep few, wide blocks.
+BLOCK_PIXELS = 1024
 
 
 class Traversal(eqx.Module):
@@ -113,10 +118,15 @@ class _Blocks(eqx.Module):
         return x.reshape((-1,) + x.shape[2:])[self.inverse]
 
 
+def block_pixels(n_pixels: int) -> int:
+    """Pixels per block of tiles for an image of ``n_pixels``: ``max(BLOCK_PIXELS, n_pixels // BLOCKS)``."""
+    return max(BLOCK_PIXELS, n_pixels // BLOCKS)
+
+
 def _blocks(bins: TileBins, length, dtype) -> _Blocks:
     px, py = _pixel_grid(bins, dtype)
     n_tiles, n_pix = px.shape
-    per_block = max(1, min(n_tiles, BLOCK_PIXELS // n_pix))
+    per_block = max(1, min(n_tiles, block_pixels(n_tiles * n_pix) // n_pix))
     n_blocks = -(-n_tiles // per_block)
     pad = n_blocks * per_block - n_tiles
     order = jnp.argsort(-length, stable=True).astype(jnp.int32)  # longest lists first
