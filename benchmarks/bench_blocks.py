@@ -89,7 +89,7 @@ def main() -> None:
                 vg = jax.jit(jax.value_and_grad(lambda g, cam=cam, cap=cap, tgt=tgt: jnp.abs(render_rgbd(g, cam, pair_capacity=cap)[0] - tgt).sum()))
                 fns[b].append((fwd, vg.lower(g).compile()))
             work[b] = np.mean([block_work(end, length) for end, length in lists])
-            per_block[b] = traversal.block_pixels(views[0][0].width * views[0][0].height)
+            per_block[b] = traversal.block_pixels(lists[0][0].size)  # the tiles' pixels, as the renderer counts them
         set_size("auto")
         best = {(b, k): np.inf for b in args.sizes for k in range(2)}
         for _ in range(args.rounds):
